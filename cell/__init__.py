@@ -1,0 +1,1 @@
+"""The pick-and-point cell: state machine, configuration, CLI, driver wiring, records."""

@@ -1,0 +1,130 @@
+"""The image contracts every package shares: intrinsics, RGB-D frames and detections.
+
+Conventions (see ../shared/DESIGN.md):
+- Camera frame `cam` is the OpenCV optical frame: +z forward (out of the lens), +x right, +y down.
+- Pixel (u, v): u = column, v = row; pixel centres sit at integer coordinates.
+- `rgb` is uint8 H x W x 3 in RGB order; `depth` is float32 metres H x W along +z of `cam`
+  (not ray length), with 0 meaning "no measurement". NaN/inf from any source become 0 here.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+COARSE_LABELS: tuple[str, ...] = ("gear", "nut", "screw")
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """Pinhole intrinsics in pixels (OpenCV convention) for an image of width x height.
+
+    `dist` holds OpenCV distortion coefficients (k1, k2, p1, p2, k3); all zeros for the
+    simulated camera and for RealSense colour streams after alignment.
+    """
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+    dist: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        if int(self.width) <= 0 or int(self.height) <= 0:
+            raise ValueError(
+                f"image size must be positive, got {self.width} x {self.height} px; "
+                "pass the resolution of the stream these intrinsics belong to"
+            )
+        if not (np.isfinite(self.fx) and np.isfinite(self.fy) and self.fx > 0 and self.fy > 0):
+            raise ValueError(f"focal lengths must be finite and positive, got fx={self.fx}, fy={self.fy}")
+        object.__setattr__(self, "width", int(self.width))
+        object.__setattr__(self, "height", int(self.height))
+        object.__setattr__(self, "dist", tuple(float(d) for d in self.dist))
+
+    @property
+    def K(self) -> np.ndarray:
+        """3x3 camera matrix (float64)."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(height, width) as numpy image shapes are written."""
+        return (self.height, self.width)
+
+    def to_dict(self) -> dict:
+        return {
+            "fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy,
+            "width": self.width, "height": self.height, "dist": list(self.dist),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Intrinsics":
+        try:
+            return cls(float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]),
+                       int(d["width"]), int(d["height"]), tuple(d.get("dist", (0.0,) * 5)))
+        except KeyError as err:
+            raise ValueError(f"intrinsics are missing the field {err}; expected fx, fy, cx, cy, width, height") from err
+
+    def matches(self, other: "Intrinsics", tol_px: float = 0.5) -> bool:
+        """True when both describe the same stream (same size, parameters within tol_px)."""
+        return (self.width == other.width and self.height == other.height
+                and all(abs(a - b) <= tol_px for a, b in
+                        ((self.fx, other.fx), (self.fy, other.fy), (self.cx, other.cx), (self.cy, other.cy))))
+
+
+def sanitize_depth(depth: np.ndarray) -> np.ndarray:
+    """Depth as float32 metres with every non-finite or negative value set to 0 (invalid)."""
+    d = np.asarray(depth, dtype=np.float32)
+    if d.ndim != 2:
+        raise ValueError(f"depth must be a 2-D H x W array in metres, got shape {d.shape}")
+    bad = ~np.isfinite(d) | (d < 0)
+    if bad.any():
+        d = d.copy()
+        d[bad] = 0.0
+    return d
+
+
+@dataclass
+class RGBDFrame:
+    """One aligned RGB-D capture.
+
+    rgb: uint8 (H, W, 3) RGB; depth: float32 (H, W) metres along cam +z, 0 = invalid;
+    timestamp: seconds (monotonic source clock); q: the arm's joint vector (rad) at capture
+    when known; meta: free-form extras (the simulator puts ground truth here, sim only).
+    """
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    intrinsics: Intrinsics
+    timestamp: float = 0.0
+    q: np.ndarray | None = None
+    meta: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        rgb = np.asarray(self.rgb)
+        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+            raise ValueError(f"rgb must be uint8 H x W x 3, got {rgb.dtype} {rgb.shape}")
+        self.rgb = rgb
+        self.depth = sanitize_depth(self.depth)
+        if rgb.shape[:2] != self.depth.shape:
+            raise ValueError(
+                f"rgb {rgb.shape[:2]} and depth {self.depth.shape} differ in size; align depth to colour first")
+        if rgb.shape[:2] != self.intrinsics.shape:
+            raise ValueError(
+                f"image is {rgb.shape[1]} x {rgb.shape[0]} px but the intrinsics are for "
+                f"{self.intrinsics.width} x {self.intrinsics.height}; use the intrinsics of this stream")
+        if self.q is not None:
+            self.q = np.asarray(self.q, dtype=np.float64).reshape(-1)
+
+
+@dataclass
+class Detection:
+    """A class-agnostic part detection: box xyxy (pixels, float), mask (bool H x W),
+    coarse label (one of COARSE_LABELS) and score in [0, 1]."""
+
+    box: np.ndarray
+    mask: np.ndarray
+    coarse_label: str
+    score: float
