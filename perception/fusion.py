@@ -1,0 +1,158 @@
+"""Appearance scoring, size-likelihood normalisation and margin-conditioned fusion (Sec. 4.3-4.5).
+
+    s_c(d)     = max_{p in P_c} <e_d, p>                       (e, p L2-normalised)
+    m_d        = s_(1) - s_(2)                                 (two largest class scores)
+    L_c(d)     = ell_c(d) - log sum_{c' in C} exp ell_{c'}(d)  (0 for all c when unreliable)
+    score_c(d) = s_c(d) + lambda * [m_d < theta] * L_c(d)
+
+Shapes: Q queries, C deployed classes, D embedding dimension.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+from scipy.special import logsumexp
+
+from perception.geometry import Measurement
+from perception.size_profile import SizeProfile
+
+THETA_DEFAULT = 0.12
+LAMBDA_DEFAULT = 0.0173
+
+
+@dataclass(frozen=True)
+class FusionParams:
+    """theta: margin below which size evidence is added; lam: its weight (paper defaults)."""
+
+    theta: float = THETA_DEFAULT
+    lam: float = LAMBDA_DEFAULT
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.theta) and np.isfinite(self.lam) and self.lam >= 0):
+            raise ValueError(f"fusion needs finite theta and lambda >= 0, got theta={self.theta}, lambda={self.lam}")
+
+
+def appearance_scores(queries: np.ndarray, pools: Sequence[np.ndarray]) -> np.ndarray:
+    """(Q, C) max-over-support cosine scores; queries (Q, D) or (D,), pools[c] (K_c, D), all
+    rows L2-normalised (not re-normalised here: the head's outputs and the banks already are)."""
+    q = np.atleast_2d(np.asarray(queries, dtype=np.float32))
+    if not pools:
+        raise ValueError("no classes deployed: enroll at least one class before scoring")
+    out = np.empty((q.shape[0], len(pools)), dtype=np.float32)
+    for c, pool in enumerate(pools):
+        p = np.asarray(pool, dtype=np.float32)
+        if p.ndim != 2 or p.shape[0] == 0 or p.shape[1] != q.shape[1]:
+            raise ValueError(f"support pool {c} has shape {p.shape}; expected (K >= 1, {q.shape[1]})")
+        out[:, c] = (q @ p.T).max(axis=1)
+    return out
+
+
+def appearance_margin(scores: np.ndarray) -> np.ndarray:
+    """(Q,) gap between the two largest class scores of each row of (Q, C) scores (inf if C = 1)."""
+    s = np.atleast_2d(np.asarray(scores, dtype=np.float64))
+    if s.shape[1] < 2:
+        return np.full(s.shape[0], np.inf)
+    top2 = np.partition(s, s.shape[1] - 2, axis=1)[:, -2:]
+    return np.abs(top2[:, 1] - top2[:, 0])
+
+
+def size_log_likelihoods(profiles: Sequence[SizeProfile], measurement: Measurement) -> np.ndarray | None:
+    """(C,) ell_c of one measurement under each class profile, or None when it is unreliable."""
+    if not measurement.reliable:
+        return None
+    return np.array([p.log_likelihood(measurement.major_m, measurement.minor_m) for p in profiles])
+
+
+def normalise_log_likelihoods(ell: np.ndarray | None, n_classes: int) -> np.ndarray:
+    """(C,) L_c = ell_c - logsumexp(ell) over the deployed classes (the class log-posterior
+    under a uniform prior); a constant vector (zeros) when ell is None (unreliable measurement)."""
+    if ell is None:
+        return np.zeros(n_classes)
+    ell = np.asarray(ell, dtype=np.float64)
+    if ell.shape != (n_classes,):
+        raise ValueError(f"expected {n_classes} log-likelihoods, got shape {ell.shape}")
+    return ell - logsumexp(ell)
+
+
+def fuse(scores: np.ndarray, L: np.ndarray, params: FusionParams = FusionParams()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Fused scores (Q, C), margins (Q,) and fired flags (Q,) for appearance scores (Q, C) and
+    normalised size log-likelihoods L (Q, C): score = s + lam * [m < theta] * L."""
+    s = np.atleast_2d(np.asarray(scores, dtype=np.float64))
+    L = np.atleast_2d(np.asarray(L, dtype=np.float64))
+    if L.shape != s.shape:
+        raise ValueError(f"scores {s.shape} and size log-likelihoods {L.shape} differ in shape")
+    m = appearance_margin(s)
+    fired = m < params.theta
+    return s + params.lam * fired[:, None] * L, m, fired
+
+
+@dataclass(frozen=True)
+class Decision:
+    """One fused decision: class index, fused (C,) scores, appearance (C,) scores, margin, fired."""
+
+    index: int
+    fused_scores: np.ndarray
+    appearance: np.ndarray
+    margin: float
+    fused: bool
+
+
+def decide(appearance: np.ndarray, profiles: Sequence[SizeProfile], measurement: Measurement,
+           params: FusionParams = FusionParams()) -> Decision:
+    """Decision for one detection from its (C,) appearance scores and its measurement.
+
+    Ties in the fused score go to the lower class index (np.argmax)."""
+    s = np.asarray(appearance, dtype=np.float64).reshape(-1)
+    if len(profiles) != len(s):
+        raise ValueError(f"{len(s)} appearance scores but {len(profiles)} size profiles")
+    L = normalise_log_likelihoods(size_log_likelihoods(profiles, measurement), len(s))
+    fused, m, fired = fuse(s[None], L[None], params)
+    return Decision(int(np.argmax(fused[0])), fused[0], s, float(m[0]), bool(fired[0]))
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """Result of `calibrate`: chosen params, their accuracy, and the full (theta x lambda) grid."""
+
+    params: FusionParams
+    accuracy: float
+    thetas: np.ndarray
+    lambdas: np.ndarray
+    grid_accuracy: np.ndarray
+
+
+def calibrate(scores: np.ndarray, L: np.ndarray, labels: np.ndarray,
+              thetas: np.ndarray | None = None, lambdas: np.ndarray | None = None) -> Calibration:
+    """Grid search of (theta, lambda) maximising accuracy on labelled detections.
+
+    scores, L: (Q, C) appearance scores and normalised size log-likelihoods; labels: (Q,) true
+    class indices. Tie-break among grid points of equal (maximal) accuracy: the smallest theta
+    (fusion fires on the fewest detections), then the smallest lambda (the weakest size
+    weight): the most conservative setting that the data support.
+    """
+    s = np.atleast_2d(np.asarray(scores, dtype=np.float64))
+    Lm = np.atleast_2d(np.asarray(L, dtype=np.float64))
+    y = np.asarray(labels).reshape(-1)
+    if len(y) == 0 or len(y) != len(s):
+        raise ValueError(f"calibration needs one label per detection, got {len(y)} labels for {len(s)} rows")
+    thetas = np.linspace(0.0, 0.3, 31) if thetas is None else np.sort(np.asarray(thetas, dtype=np.float64))
+    lambdas = np.geomspace(1e-3, 1.0, 31) if lambdas is None else np.sort(np.asarray(lambdas, dtype=np.float64))
+    m = appearance_margin(s)
+    acc = np.empty((len(thetas), len(lambdas)))
+    for i, th in enumerate(thetas):
+        fired = (m < th)[:, None]
+        for j, lam in enumerate(lambdas):
+            acc[i, j] = np.mean(np.argmax(s + lam * fired * Lm, axis=1) == y)
+    best = acc.max()
+    i, j = np.argwhere(acc == best)[0]  # row-major: smallest theta first, then smallest lambda
+    return Calibration(FusionParams(float(thetas[i]), float(lambdas[j])), float(best), thetas, lambdas, acc)
+
+
+def capture_set(existing_scores: np.ndarray, new_scores: np.ndarray) -> np.ndarray:
+    """(Q,) bool: detections of existing classes captured by a newly enrolled class, i.e.
+    max_n s_n > max_e s_e (Proposition 1); existing (Q, E), new (Q, N) appearance scores."""
+    e = np.atleast_2d(np.asarray(existing_scores))
+    n = np.atleast_2d(np.asarray(new_scores))
+    return n.max(axis=1) > e.max(axis=1)
