@@ -1,0 +1,168 @@
+"""Weight-free depth segmenter for tabletop cells: table plane + height + connected components.
+
+1. back-project valid depth (`cam`, metres), fit the table plane by RANSAC (seeded), refine by
+   least squares on its inliers; 2. height of every pixel above the plane (towards the camera);
+3. pixels higher than `min_height_m` -> opening -> 8-connected components; 4. gates on pixel
+count and metric area; 5. a coarse label from the mask's shape (or a user hook).
+
+Shape rule for the coarse label (documented guess, not learnt): elongation of the minimum-area
+rectangle >= `screw_elongation` -> "screw"; else solidity (area / convex hull) below
+`gear_solidity` (teeth) -> "gear"; else "nut". Pass `coarse_classifier(rgb_crop, mask_crop)
+-> label` to replace it.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from perception.frames import COARSE_LABELS, Detection, RGBDFrame
+from perception.geometry import pixel_rays
+from perception.segmenters import register_segmenter
+
+
+@dataclass(frozen=True)
+class DepthSegmenterParams:
+    """Thresholds in metres / pixels; see the module docstring for what each gate does."""
+
+    ransac_iters: int = 200
+    plane_tol_m: float = 0.004
+    sample_stride: int = 4
+    min_height_m: float = 0.003
+    max_height_m: float = 0.25
+    open_px: int = 1
+    min_pixels: int = 40
+    min_area_m2: float = 2e-5
+    max_area_m2: float = 0.04
+    screw_elongation: float = 2.0
+    gear_solidity: float = 0.88
+    seed: int = 0
+
+
+def fit_plane_ransac(points_cam: np.ndarray, tol_m: float, iters: int,
+                     rng: np.random.Generator) -> tuple[np.ndarray, float, np.ndarray] | None:
+    """Dominant plane n . p + d = 0 of (N, 3) points (cam, metres), n unit and pointing to the
+    camera (d > 0 for a plane in front of it). Returns (n, d, inlier mask) or None (< 3 points)."""
+    n_pts = len(points_cam)
+    if n_pts < 3:
+        return None
+    best_count, best = -1, None
+    for _ in range(iters):
+        a, b, c = points_cam[rng.choice(n_pts, 3, replace=False)]
+        n = np.cross(b - a, c - a)
+        norm = np.linalg.norm(n)
+        if norm < 1e-12:
+            continue
+        n = n / norm
+        inl = np.abs(points_cam @ n - n @ a) < tol_m
+        count = int(inl.sum())
+        if count > best_count:
+            best_count, best = count, inl
+    if best is None or best_count < 3:
+        return None
+    inl_pts = points_cam[best]
+    centre = inl_pts.mean(axis=0)
+    n = np.linalg.svd(inl_pts - centre, full_matrices=False)[2][2]
+    d = -float(n @ centre)
+    if d < 0:  # orient the normal towards the camera (origin): n . 0 + d > 0
+        n, d = -n, -d
+    inliers = np.abs(points_cam @ n + d) < tol_m
+    return n, d, inliers
+
+
+def shape_coarse_label(mask_crop: np.ndarray, params: DepthSegmenterParams = DepthSegmenterParams()) -> str:
+    """Coarse label guess from a bool mask crop's shape (see module docstring)."""
+    m = mask_crop.astype(np.uint8)
+    contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    if not contours:
+        return COARSE_LABELS[2]
+    cnt = max(contours, key=cv2.contourArea)
+    (_, _), (w, h), _ = cv2.minAreaRect(cnt)
+    if min(w, h) <= 0 or max(w, h) / min(w, h) >= params.screw_elongation:
+        return "screw"
+    hull_area = cv2.contourArea(cv2.convexHull(cnt))
+    solidity = cv2.contourArea(cnt) / hull_area if hull_area > 0 else 1.0
+    return "gear" if solidity < params.gear_solidity else "nut"
+
+
+class DepthSegmenter:
+    """Table-plane depth segmenter; `segment(frame) -> list[Detection]` (largest first).
+
+    Returns [] when the frame has too little valid depth to find a table (never raises on
+    all-zero or NaN depth). score = min(1, component height / (4 min_height_m))."""
+
+    name = "depth"
+
+    def __init__(self, params: DepthSegmenterParams = DepthSegmenterParams(),
+                 coarse_classifier: Callable[[np.ndarray, np.ndarray], str] | None = None) -> None:
+        self.params = params
+        self.coarse_classifier = coarse_classifier
+
+    def height_map(self, frame: RGBDFrame) -> np.ndarray | None:
+        """H x W height above the fitted table plane (metres, + towards the camera; NaN where
+        depth is invalid), or None when no plane can be fitted."""
+        p = self.params
+        depth, K = frame.depth, frame.intrinsics
+        H, W = depth.shape
+        vv, uu = np.mgrid[0:H:p.sample_stride, 0:W:p.sample_stride]
+        zs = depth[vv, uu]
+        ok = zs > 0
+        if ok.sum() < 50:
+            return None
+        x, y = pixel_rays(uu[ok], vv[ok], K)
+        pts = np.stack([x * zs[ok], y * zs[ok], zs[ok]], axis=1)
+        plane = fit_plane_ransac(pts, p.plane_tol_m, p.ransac_iters, np.random.default_rng(p.seed))
+        if plane is None:
+            return None
+        n, d, _ = plane
+        xa, ya = pixel_rays(*np.meshgrid(np.arange(W), np.arange(H)), K)
+        xa, ya = xa.reshape(H, W), ya.reshape(H, W)
+        h = depth * (n[0] * xa + n[1] * ya + n[2]) + d
+        return np.where(depth > 0, h, np.nan).astype(np.float32)
+
+    def segment(self, frame: RGBDFrame) -> list[Detection]:
+        p = self.params
+        h = self.height_map(frame)
+        if h is None:
+            return []
+        fg = np.nan_to_num(h, nan=0.0)
+        fg = ((fg > p.min_height_m) & (fg < p.max_height_m)).astype(np.uint8)
+        if p.open_px > 0:
+            k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * p.open_px + 1, 2 * p.open_px + 1))
+            fg = cv2.morphologyEx(fg, cv2.MORPH_OPEN, k)
+        n_lab, labels, stats, _ = cv2.connectedComponentsWithStats(fg, connectivity=8)
+        K = frame.intrinsics
+        f2 = K.fx * K.fy
+        dets: list[Detection] = []
+        for i in range(1, n_lab):
+            x0, y0, w, hh, area = stats[i]
+            if area < p.min_pixels:
+                continue
+            sl = (slice(y0, y0 + hh), slice(x0, x0 + w))
+            comp = labels[sl] == i
+            z = frame.depth[sl][comp]
+            area_m2 = float(np.sum(z.astype(np.float64) ** 2) / f2)
+            if not (p.min_area_m2 <= area_m2 <= p.max_area_m2):
+                continue
+            mask = np.zeros(frame.depth.shape, dtype=bool)
+            mask[sl] = comp
+            if self.coarse_classifier is not None:
+                label = self.coarse_classifier(frame.rgb[sl], comp)
+                if label not in COARSE_LABELS:
+                    raise ValueError(f"coarse_classifier returned {label!r}; it must return one of {COARSE_LABELS}")
+            else:
+                label = shape_coarse_label(comp, p)
+            height = float(np.nanmax(h[sl][comp]))
+            score = float(min(1.0, height / (4 * p.min_height_m)))
+            box = np.array([x0, y0, x0 + w, y0 + hh], dtype=np.float64)
+            dets.append(Detection(box, mask, label, score))
+        dets.sort(key=lambda d: -int(d.mask.sum()))
+        return dets
+
+
+@register_segmenter("depth")
+def _make_depth(**kwargs) -> DepthSegmenter:
+    coarse = kwargs.pop("coarse_classifier", None)
+    return DepthSegmenter(DepthSegmenterParams(**kwargs), coarse)
