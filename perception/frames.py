@@ -9,6 +9,7 @@ Conventions (see ../shared/DESIGN.md):
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -128,3 +129,29 @@ class Detection:
     mask: np.ndarray
     coarse_label: str
     score: float
+
+
+class CameraTimeout(RuntimeError):
+    """The camera delivered no frame within its timeout (unplugged, stalled USB, stopped stream)."""
+
+
+@runtime_checkable
+class Camera(Protocol):
+    """An aligned RGB-D camera (the RealSense driver and the simulated D455 both implement it)."""
+
+    @property
+    def intrinsics(self) -> Intrinsics:
+        """Intrinsics of the colour stream that depth is aligned to."""
+        ...
+
+    def start(self) -> None:
+        """Open the device/stream (idempotent)."""
+        ...
+
+    def capture(self, timeout_s: float = 2.0) -> RGBDFrame:
+        """The next aligned frame; raises CameraTimeout when none arrives within timeout_s."""
+        ...
+
+    def stop(self) -> None:
+        """Close the stream (idempotent, safe in `finally`)."""
+        ...
