@@ -6,11 +6,7 @@ model, the data, and the renderers. The arm is generated from the shared ArmSpec
 """
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
-
-if not os.environ.get("DISPLAY"):
-    os.environ.setdefault("MUJOCO_GL", "egl")
 
 import mujoco
 import numpy as np
@@ -111,11 +107,11 @@ def _board_xml(board: BoardPlacement) -> tuple[str, str, dict[str, bytes]]:
     faces = np.array([[0, 2, 1], [0, 3, 2]])
     assets = (f'<texture name="board_tex" type="2d" file="board.png"/>\n'
               f'<material name="board_mat" texture="board_tex" specular="0.05" shininess="0.05"/>\n'
-              f'<mesh name="board_face" vertex="{vec(verts)}" texcoord="{vec(tex)}" face="{vec(faces)}"/>')
+              f'<mesh name="board_face" inertia="shell" vertex="{vec(verts)}" texcoord="{vec(tex)}" face="{" ".join(str(int(i)) for i in faces.ravel())}"/>')
     body = (f'<body name="board" {pose_attrs(board.T_world_target)}>\n'
-            f'<geom name="board_face" type="mesh" mesh="board_face" material="board_mat" pos="0 0 -0.0002" '
+            f'<geom name="board_face" type="mesh" mesh="board_face" material="board_mat" '
             f'contype="0" conaffinity="0"/>\n'
-            f'<geom name="board_backing" type="box" pos="{num(w / 2)} {num(h / 2)} {num(t / 2)}" '
+            f'<geom name="board_backing" type="box" pos="{num(w / 2)} {num(h / 2)} {num(t / 2 + 0.0003)}" '
             f'size="{num(w / 2 + 0.01)} {num(h / 2 + 0.01)} {num(t / 2)}" rgba="0.95 0.95 0.95 1" contype="0" conaffinity="0"/>\n'
             f'</body>')
     return assets, body, {"board.png": png.tobytes()}
@@ -144,7 +140,7 @@ def world_xml(spec: WorldSpec) -> tuple[str, dict[str, bytes], ArmMJCF | None, d
         T = placement.T_world_part
         frag = part_mjcf(part, f"part{k}", T[:3, 3], quat_from_R(T[:3, :3]))
         if placement.cls not in seen_classes:
-            asset_xml.append(frag.assets)
+            asset_xml.append(frag.asset)
             seen_classes.add(placement.cls)
         body_xml.append(frag.body)
     if spec.board is not None:
