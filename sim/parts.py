@@ -1,0 +1,627 @@
+"""The 18-class part inventory as procedural meshes with true metric dimensions.
+
+Dimensions come from `sim/data/parts.toml` (millimetres there, metres here).
+
+Frames (see ../shared/DESIGN.md for the `T_a_b` convention):
+- `canon`, the frame a part is drawn in. Nuts and gears: origin at the centre of the bottom
+  face, +z along the axis (a gear's hub is on top). Screws: origin at the centre of the head's
+  outer face, +x along the axis towards the tip, a head flat facing -z.
+- `part`, the frame the simulation uses: origin at the centre of mass of the solid (uniform
+  density) and axes such that the most stable resting pose on a horizontal table is the
+  identity with +z up; the table plane is z = -rest_height(spec). Nuts and gears lie flat,
+  so `part` is `canon` shifted. A screw lies on its side on a head flat, but with its tip
+  resting on the table too (its centre of mass lies beyond the head), so its axis dips from
+  +x towards -z by `screw_tilt(spec)` (5-11 degrees for this inventory): exactly the pose a
+  real screw and the MuJoCo convex-hull contact take.
+"""
+from __future__ import annotations
+
+import math
+import re
+import tomllib
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+from types import MappingProxyType
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from sim.meshes import Mesh, MeshError, loft_rings, mass_properties, mesh_volume, most_stable_rest
+
+__all__ = [
+    "FORMAT_VERSION", "Material", "Mesh", "PROBE_CLASSES", "PartDataError", "PartMJCF", "PartSpec",
+    "TRAINING_CLASSES", "UnknownPart", "footprint_extents", "get_part", "load_material", "load_parts",
+    "mesh_volume", "part_inertia", "part_mass", "part_material_xml", "part_mesh", "part_mesh_xml", "part_mjcf",
+    "part_names", "rest_height",
+    "screw_tilt", "T_part_canon",
+]
+
+FORMAT_VERSION = 1
+DATA_FILE = Path(__file__).with_name("data") / "parts.toml"
+
+PROBE_CLASSES: tuple[str, ...] = ("screw_h", "screw_i")
+TRAINING_CLASSES: tuple[str, ...] = (
+    "gear_a", "gear_b",
+    "nut_a", "nut_b", "nut_c", "nut_d", "nut_e", "nut_f", "nut_g",
+    "screw_a", "screw_b", "screw_c", "screw_d", "screw_e", "screw_f", "screw_g",
+)
+
+# Mesh resolution. Nut loops: 72 angles (5 deg; hex corners fall on them). Screw loops: 24
+# (15 deg; corners and the flat normals fall on them). Gears: 8 vertices per tooth.
+NUT_SEGMENTS = 72
+SCREW_SEGMENTS = 24
+# Gear tooth outline as (fraction of the pitch angle, radius selector) from a root centre;
+# the tip land spans +-TIP_LAND pitch about the tooth centre (0.5).
+TIP_LAND = 0.15
+_TOOTH_U = (0.0, 0.15, 0.25, 0.5 - TIP_LAND, 0.5, 0.5 + TIP_LAND, 0.75, 0.85)
+_TOOTH_R = ("root", "root", "mid", "tip", "tip", "tip", "mid", "root")
+CHAMFER_ANGLE = math.radians(30.0)  # nut corner chamfer, from the face plane
+FOOTPRINT_RANGE_M = (0.020, 0.090)
+# Footprint ranges hold for camera rays up to this far off vertical (parts within ~0.35 m of
+# the point under a camera 0.6 m up); the data file is checked so that no part hides its own
+# footprint edge from such rays.
+VIEW_ANGLE_LIMIT = math.radians(30.0)
+
+_REQUIRED: dict[str, tuple[str, ...]] = {
+    "gear": ("tip_diameter_mm", "root_diameter_mm", "thickness_mm", "bore_diameter_mm",
+             "hub_diameter_mm", "hub_height_mm"),
+    "nut": ("across_flats_mm", "thickness_mm", "hole_diameter_mm", "chamfer_mm",
+            "flange_diameter_mm", "flange_thickness_mm"),
+    "screw": ("head_across_flats_mm", "head_height_mm", "shaft_diameter_mm", "shaft_length_mm",
+              "thread_length_mm", "thread_pitch_mm", "thread_depth_mm", "tip_chamfer_mm"),
+}
+_NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_.\-]*$")
+
+
+class PartDataError(ValueError):
+    """The parts data file is missing, malformed, or describes an impossible part."""
+
+
+class UnknownPart(KeyError):
+    """A class name that is not in the inventory; the message lists the known names."""
+
+    def __str__(self) -> str:  # KeyError would print the repr of the message
+        return str(self.args[0]) if self.args else ""
+
+
+@dataclass(frozen=True)
+class PartSpec:
+    """One part class.
+
+    `dims` maps dimension names (the data file's keys without `_mm`) to metres; `rgba` is the
+    print colour in 0..1 with alpha 1; `teeth` is the tooth count (gears) or 0.
+    """
+
+    name: str
+    coarse: str
+    rgba: tuple[float, float, float, float]
+    dims: Mapping[str, float] = field(hash=False)
+    teeth: int = 0
+
+    def dim(self, key: str) -> float:
+        """One dimension in metres; raises PartDataError naming the class and the known keys."""
+        try:
+            return float(self.dims[key])
+        except KeyError as err:
+            raise PartDataError(f"{self.name} has no dimension {key!r}; it has {sorted(self.dims)}") from err
+
+
+@dataclass(frozen=True)
+class Material:
+    """Print material: `density_kg_m3` of solid PLA, `infill_factor` (effective solid fraction),
+    MuJoCo `friction` (sliding, torsional m, rolling m), `specular`/`shininess` for rendering."""
+
+    density_kg_m3: float
+    infill_factor: float
+    friction: tuple[float, float, float]
+    specular: float
+    shininess: float
+
+    @property
+    def effective_density(self) -> float:
+        """kg/m^3 of the printed part (solid density times infill factor)."""
+        return self.density_kg_m3 * self.infill_factor
+
+
+# ----------------------------------------------------------------------------- loading
+
+
+def _fail(path: Path, where: str, msg: str) -> PartDataError:
+    return PartDataError(f"{path}: {where}: {msg}")
+
+
+def _positive(path: Path, where: str, value: object, *, allow_zero: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise _fail(path, where, f"must be a number, got {value!r}")
+    if value < 0 or (value == 0 and not allow_zero):
+        raise _fail(path, where, f"must be {'>= 0' if allow_zero else '> 0'}, got {value!r}")
+    return float(value)
+
+
+def _parse_class(path: Path, name: str, table: object) -> PartSpec:
+    where = f"classes.{name}"
+    if not isinstance(table, dict):
+        raise _fail(path, where, "must be a table")
+    if not _NAME_RE.match(name):
+        raise _fail(path, where, "class names may use letters, digits, '_', '.', '-' only")
+    coarse = table.get("coarse")
+    if coarse not in _REQUIRED:
+        raise _fail(path, f"{where}.coarse", f"must be one of {sorted(_REQUIRED)}, got {coarse!r}")
+    color = table.get("color")
+    if (not isinstance(color, list) or len(color) != 3
+            or not all(isinstance(c, (int, float)) and not isinstance(c, bool) and 0 <= c <= 1 for c in color)):
+        raise _fail(path, f"{where}.color", f"must be [r, g, b] with values in 0..1, got {color!r}")
+    allowed = set(_REQUIRED[coarse]) | {"coarse", "color"} | ({"teeth"} if coarse == "gear" else set())
+    extra = sorted(set(table) - allowed)
+    if extra:
+        raise _fail(path, where, f"unknown keys {extra} for a {coarse}; known: {sorted(allowed)}")
+    dims: dict[str, float] = {}
+    for key in _REQUIRED[coarse]:
+        if key not in table:
+            raise _fail(path, f"{where}.{key}", f"missing (a {coarse} needs {list(_REQUIRED[coarse])})")
+        dims[key[:-3]] = _positive(path, f"{where}.{key}", table[key], allow_zero=True) / 1000.0
+    teeth = 0
+    if coarse == "gear":
+        teeth = table.get("teeth")
+        if isinstance(teeth, bool) or not isinstance(teeth, int) or teeth < 6 or teeth % 2:
+            raise _fail(path, f"{where}.teeth", f"must be an even integer >= 6, got {teeth!r}")
+    spec = PartSpec(name, coarse, (*map(float, color), 1.0), MappingProxyType(dims), teeth)
+    try:
+        _validate_geometry(spec)
+    except PartDataError as err:
+        raise _fail(path, where, str(err)) from err
+    return spec
+
+
+def _validate_geometry(spec: PartSpec) -> None:
+    """Raise PartDataError if the dimensions cannot make a closed, sensible solid."""
+    d = spec.dims
+    mm = 1e-3
+    if spec.coarse == "gear":
+        for k in ("tip_diameter", "root_diameter", "thickness", "bore_diameter"):
+            if d[k] <= 0:
+                raise PartDataError(f"{k}_mm must be > 0")
+        if not d["tip_diameter"] > d["root_diameter"] > d["bore_diameter"] + 2 * mm:
+            raise PartDataError("need tip_diameter > root_diameter > bore_diameter + 2 mm")
+        if (d["hub_height"] > 0) != (d["hub_diameter"] > 0):
+            raise PartDataError("hub_diameter_mm and hub_height_mm must both be 0 (no hub) or both > 0")
+        if d["hub_height"] > 0 and not d["bore_diameter"] + 2 * mm < d["hub_diameter"] < d["root_diameter"] - 2 * mm:
+            raise PartDataError("need bore_diameter + 2 mm < hub_diameter < root_diameter - 2 mm")
+    elif spec.coarse == "nut":
+        af, t, hole, c = d["across_flats"], d["thickness"], d["hole_diameter"], d["chamfer"]
+        fd, ft = d["flange_diameter"], d["flange_thickness"]
+        if af <= 0 or t <= 0 or hole <= 0:
+            raise PartDataError("across_flats_mm, thickness_mm and hole_diameter_mm must be > 0")
+        if (fd > 0) != (ft > 0):
+            raise PartDataError("flange_diameter_mm and flange_thickness_mm must both be 0 or both > 0")
+        ledge = (t - ft) * math.tan(VIEW_ANGLE_LIMIT)
+        if fd > 0 and (fd - 2 / math.sqrt(3) * af) / 2 < max(ledge, 0.5 * mm):
+            raise PartDataError(
+                f"the flange must stick out beyond the hex corners by (thickness - flange_thickness) x "
+                f"tan {math.degrees(VIEW_ANGLE_LIMIT):.0f} deg = {ledge * 1e3:.2f} mm so an oblique camera "
+                "still sees its far rim: widen it or lower the hex")
+        faces = 1 if fd > 0 else 2
+        if ft + faces * c >= t:
+            raise PartDataError("chamfers and flange leave no straight hex wall: reduce them or thicken the nut")
+        if hole >= 2 * _chamfer_face_radius(spec) - 2 * mm:
+            raise PartDataError("hole_diameter must stay 2 mm inside the hex flats and the chamfer circle")
+    else:
+        af, k, dia, length = d["head_across_flats"], d["head_height"], d["shaft_diameter"], d["shaft_length"]
+        tl, p, depth, c = d["thread_length"], d["thread_pitch"], d["thread_depth"], d["tip_chamfer"]
+        if min(af, k, dia, length) <= 0:
+            raise PartDataError("head and shaft dimensions must be > 0")
+        if af < dia + 2 * mm:
+            raise PartDataError("head_across_flats must exceed shaft_diameter by at least 2 mm")
+        if tl > length or c >= length:
+            raise PartDataError("thread_length and tip_chamfer must fit on the shaft")
+        if tl > 0 and (p <= 0 or not 0 < depth < dia / 4):
+            raise PartDataError("a thread needs thread_pitch > 0 and 0 < thread_depth < shaft_diameter / 4")
+        if c >= dia / 2 - depth:
+            raise PartDataError("tip_chamfer must be smaller than the thread core radius")
+    (lo, hi), (mlo, mhi) = footprint_extents(spec)
+    if mlo < FOOTPRINT_RANGE_M[0] or hi > FOOTPRINT_RANGE_M[1]:
+        raise PartDataError(
+            f"top-down footprint {mlo * 1e3:.1f}..{hi * 1e3:.1f} mm leaves the "
+            f"{FOOTPRINT_RANGE_M[0] * 1e3:.0f}-{FOOTPRINT_RANGE_M[1] * 1e3:.0f} mm the wrist camera resolves; resize the part")
+
+
+@lru_cache(maxsize=8)
+def _load(path: Path) -> tuple[Mapping[str, PartSpec], Material]:
+    try:
+        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError as err:
+        raise PartDataError(f"{path}: parts data file not found; it ships in sim/data/") from err
+    except tomllib.TOMLDecodeError as err:
+        raise PartDataError(f"{path}: not valid TOML: {err}") from err
+    if raw.get("format_version") != FORMAT_VERSION:
+        raise _fail(path, "format_version", f"expected {FORMAT_VERSION}, got {raw.get('format_version')!r}")
+    mat = raw.get("material")
+    if not isinstance(mat, dict):
+        raise _fail(path, "material", "missing [material] table")
+    try:
+        fr = mat["friction"]
+        if not isinstance(fr, list) or len(fr) != 3:
+            raise _fail(path, "material.friction", f"must be [sliding, torsional, rolling], got {fr!r}")
+        material = Material(
+            _positive(path, "material.density_kg_m3", mat["density_kg_m3"]),
+            _positive(path, "material.infill_factor", mat["infill_factor"]),
+            tuple(_positive(path, "material.friction", f) for f in fr),  # type: ignore[arg-type]
+            _positive(path, "material.specular", mat["specular"], allow_zero=True),
+            _positive(path, "material.shininess", mat["shininess"], allow_zero=True),
+        )
+    except KeyError as err:
+        raise _fail(path, f"material.{err.args[0]}", "missing") from err
+    if material.infill_factor > 1:
+        raise _fail(path, "material.infill_factor", f"is a solid fraction in (0, 1], got {material.infill_factor}")
+    classes = raw.get("classes")
+    if not isinstance(classes, dict) or not classes:
+        raise _fail(path, "classes", "missing or empty [classes.*] tables")
+    specs = {name: _parse_class(path, name, table) for name, table in classes.items()}
+    return MappingProxyType(specs), material
+
+
+def load_parts(path: str | Path | None = None) -> dict[str, PartSpec]:
+    """All part classes by name, from `path` (default: the shipped sim/data/parts.toml). Cached."""
+    return dict(_load(Path(path) if path is not None else DATA_FILE)[0])
+
+
+def load_material(path: str | Path | None = None) -> Material:
+    """The print material of the data file (shared by every class). Cached."""
+    return _load(Path(path) if path is not None else DATA_FILE)[1]
+
+
+def part_names() -> list[str]:
+    """Class names of the shipped inventory, sorted."""
+    return sorted(load_parts())
+
+
+def get_part(name: str) -> PartSpec:
+    """The shipped class `name`; raises UnknownPart listing the known names."""
+    parts = load_parts()
+    try:
+        return parts[name]
+    except KeyError as err:
+        raise UnknownPart(f"unknown part class {name!r}; known classes: {', '.join(sorted(parts))}") from err
+
+
+# ----------------------------------------------------------------------------- geometry
+
+
+def _hex_radius(across_flats: float, angles: np.ndarray) -> np.ndarray:
+    """Polar radius of a regular hexagon with corners at 0, 60, ... deg."""
+    psi = np.mod(angles, np.pi / 3) - np.pi / 6  # angle to the nearest flat normal (30, 90, ... deg)
+    return across_flats / 2 / np.cos(psi)
+
+
+def _chamfer_face_radius(spec: PartSpec) -> float:
+    """Radius of the bearing circle a nut chamfer leaves on the face (hex inradius if none)."""
+    af, c = spec.dims["across_flats"], spec.dims["chamfer"]
+    if c <= 0:
+        return af / 2
+    return min(af / 2, af / math.sqrt(3) - c / math.tan(CHAMFER_ANGLE))
+
+
+def _nut_canon(spec: PartSpec) -> Mesh:
+    d = spec.dims
+    ang = np.arange(NUT_SEGMENTS) * (2 * np.pi / NUT_SEGMENTS)
+    hexr = _hex_radius(d["across_flats"], ang)
+    t, c, ft = d["thickness"], d["chamfer"], d["flange_thickness"]
+    r_face = _chamfer_face_radius(spec)
+
+    def chamfered(depth: float) -> np.ndarray:  # outline `depth` into the chamfer from a face
+        return np.minimum(hexr, r_face + depth / math.tan(CHAMFER_ANGLE))
+
+    outer: list[tuple[float, np.ndarray]] = []
+    if ft > 0:
+        rf = np.full(NUT_SEGMENTS, d["flange_diameter"] / 2)
+        outer += [(0.0, rf), (ft, rf), (ft, hexr)]
+    elif c > 0:
+        outer += [(0.0, chamfered(0.0)), (c / 2, chamfered(c / 2)), (c, hexr)]
+    else:
+        outer += [(0.0, hexr)]
+    if c > 0:
+        outer += [(t - c, hexr), (t - c / 2, chamfered(c / 2)), (t, chamfered(0.0))]
+    else:
+        outer += [(t, hexr)]
+    hole = np.full(NUT_SEGMENTS, d["hole_diameter"] / 2)
+    return _loft(ang, outer + [(t, hole), (0.0, hole)], hollow=True, spec=spec)
+
+
+def _gear_angles_radii(spec: PartSpec) -> tuple[np.ndarray, np.ndarray]:
+    """Tooth outline: angles (8N,) with a tooth centre at angle 0, radii (8N,) in metres."""
+    d, n = spec.dims, spec.teeth
+    rt, rr = d["tip_diameter"] / 2, d["root_diameter"] / 2
+    pick = {"tip": rt, "root": rr, "mid": (rt + rr) / 2}
+    pitch = 2 * np.pi / n
+    u = np.asarray(_TOOTH_U)
+    ang = ((np.arange(n)[:, None] + u[None, :] - 0.5) * pitch).ravel()
+    rad = np.tile([pick[s] for s in _TOOTH_R], n)
+    return ang, rad
+
+
+def _gear_canon(spec: PartSpec) -> Mesh:
+    d = spec.dims
+    ang, teeth = _gear_angles_radii(spec)
+    t, hh = d["thickness"], d["hub_height"]
+    outer = [(0.0, teeth), (t, teeth)]
+    if hh > 0:
+        hub = np.full(len(ang), d["hub_diameter"] / 2)
+        outer += [(t, hub), (t + hh, hub)]
+    bore = np.full(len(ang), d["bore_diameter"] / 2)
+    return _loft(ang, outer + [(t + hh, bore), (0.0, bore)], hollow=True, spec=spec)
+
+
+def _screw_profile(spec: PartSpec) -> list[tuple[float, float]]:
+    """(z, r) of the shaft along its axis from under the head to the tip (axis frame, m)."""
+    d = spec.dims
+    k, r, length = d["head_height"], d["shaft_diameter"] / 2, d["shaft_length"]
+    tl, p, depth, c = d["thread_length"], d["thread_pitch"], d["thread_depth"], d["tip_chamfer"]
+    z_end = k + length - c
+    pts = [(k, r)]
+    if tl > 0:
+        z0 = k + length - tl
+        pts.append((z0, r))
+        j = 1
+        while z0 + j * p / 2 < z_end - 1e-9:
+            pts.append((z0 + j * p / 2, r - depth if j % 2 else r))
+            j += 1
+    pts += [(z_end, r), (k + length, r - c)]
+    out: list[tuple[float, float]] = []
+    for z, rad in pts:  # drop repeats (shank of zero length, no chamfer)
+        if not out or abs(z - out[-1][0]) > 1e-12 or abs(rad - out[-1][1]) > 1e-12:
+            out.append((z, rad))
+    return out
+
+
+# canon (x along the axis, flat at -z) from the axis frame the screw is lofted in (z along the axis)
+_R_CANON_AXIS = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+
+
+def _screw_canon(spec: PartSpec) -> Mesh:
+    d = spec.dims
+    ang = np.arange(SCREW_SEGMENTS) * (2 * np.pi / SCREW_SEGMENTS)
+    hexr = _hex_radius(d["head_across_flats"], ang)
+    rings = [(0.0, hexr), (d["head_height"], hexr)] + [(z, np.full(SCREW_SEGMENTS, r)) for z, r in _screw_profile(spec)]
+    m = _loft(ang, rings, hollow=False, spec=spec)
+    T = np.eye(4)
+    T[:3, :3] = _R_CANON_AXIS
+    return m.transformed(T)
+
+
+def _loft(ang: np.ndarray, rings: Sequence[tuple[float, np.ndarray]], *, hollow: bool, spec: PartSpec) -> Mesh:
+    try:
+        return loft_rings(ang, rings, hollow=hollow)
+    except MeshError as err:
+        raise PartDataError(f"{spec.name}: cannot build its mesh: {err}") from err
+
+
+_BUILDERS = {"nut": _nut_canon, "gear": _gear_canon, "screw": _screw_canon}
+
+
+@dataclass(frozen=True)
+class _Geometry:
+    mesh: Mesh                 # part frame
+    T_part_canon: np.ndarray   # 4x4
+    rest_height: float         # m
+    volume: float              # m^3
+    inertia_unit: np.ndarray   # (3,3) part frame, per unit density (m^5)
+
+
+@lru_cache(maxsize=64)
+def _geometry(spec: PartSpec) -> _Geometry:
+    canon = _BUILDERS[spec.coarse](spec)
+    props = mass_properties(canon, 1.0)
+    rest = most_stable_rest(canon, props.com, prefer_normal=(0.0, 0.0, -1.0))
+    T = np.eye(4)
+    T[:3, :3] = rest.R_rest_mesh
+    T[:3, 3] = -rest.R_rest_mesh @ props.com
+    T.flags.writeable = False
+    mesh = canon.transformed(T)
+    inertia = rest.R_rest_mesh @ props.inertia @ rest.R_rest_mesh.T
+    inertia.flags.writeable = False
+    return _Geometry(mesh, T, rest.height, props.mass, inertia)
+
+
+def part_mesh(spec: PartSpec) -> Mesh:
+    """Closed, outward-wound mesh in the `part` frame (origin at the com, rest pose = identity).
+
+    Cached per spec; the arrays are read-only.
+    """
+    return _geometry(spec).mesh
+
+
+def T_part_canon(spec: PartSpec) -> np.ndarray:
+    """4x4 pose of the drawing frame `canon` in the `part` frame (p_part = T @ p_canon)."""
+    return _geometry(spec).T_part_canon
+
+
+def rest_height(spec: PartSpec) -> float:
+    """Distance (m) from the part origin (com) down to the table plane in the rest pose."""
+    return _geometry(spec).rest_height
+
+
+def part_mass(spec: PartSpec, material: Material | None = None) -> float:
+    """Mass in kg: mesh volume x PLA density x infill factor."""
+    material = material or load_material()
+    return _geometry(spec).volume * material.effective_density
+
+
+def part_inertia(spec: PartSpec, material: Material | None = None) -> np.ndarray:
+    """(3,3) inertia tensor in kg m^2 about the com, in the `part` frame (printed part density)."""
+    material = material or load_material()
+    return _geometry(spec).inertia_unit * material.effective_density
+
+
+def screw_tilt(spec: PartSpec) -> float:
+    """Angle (rad) by which a resting screw's axis dips from horizontal, tip down; 0 otherwise.
+
+    A screw lying on a head flat touches the table along the head flat's inner edge (x = head
+    height in `canon`) and, if its com lies beyond the head, at the shaft's lowest far point:
+    the full-diameter crest where the tip chamfer starts. The support plane through both gives
+    tan(tilt) = (head_across_flats - shaft_diameter) / (2 (shaft_length - tip_chamfer)).
+    (The chamfered tip end lies above that plane since the chamfer is 45 deg.) The com test
+    uses the head prism + plain shaft cylinder; threads shift it by far less than the margin.
+    """
+    if spec.coarse != "screw":
+        return 0.0
+    d = spec.dims
+    af, k, dia, length, c = (d["head_across_flats"], d["head_height"], d["shaft_diameter"],
+                             d["shaft_length"], d["tip_chamfer"])
+    v_head, v_shaft = math.sqrt(3) / 2 * af**2 * k, math.pi / 4 * dia**2 * length
+    x_com = (v_head * k / 2 + v_shaft * (k + length / 2)) / (v_head + v_shaft)
+    if x_com <= k:
+        return 0.0
+    return math.atan2(af - dia, 2 * (length - c))
+
+
+def footprint_extents(spec: PartSpec) -> tuple[tuple[float, float], tuple[float, float]]:
+    """((major_lo, major_hi), (minor_lo, minor_hi)) in metres: the PCA extents a top-down view of
+    the resting part can give.
+
+    A top-down PCA measurement takes the spread (max - min) of the visible points along the two
+    principal axes of their table-plane projection, i.e. the footprint's width w(theta) along
+    the major axis theta and along theta + 90 deg. Derived from the data-file dimensions:
+
+    - Nuts and gears have n-fold symmetry (n >= 3), so the covariance is isotropic and the PCA
+      axes can fall at any theta: major = max(w(theta), w(theta + 90)), minor = min(...), over
+      all theta. The width of a centrally symmetric outline whose hull corners lie on radius R
+      is w = 2 R cos(delta), delta the angle from theta to the nearest corner.
+      Hex (corners every 60 deg, AC = 2 AF / sqrt(3)): theta + 90 deg is half a period away,
+      so the two widths are equal at delta = 15 deg: major in [AC cos 15, AC], minor in
+      [AF, AC cos 15].
+      Flange nut: the flange circle (drawn as a NUT_SEGMENTS-gon) hides the hex: both in
+      [D cos(pi / NUT_SEGMENTS), D].
+      Gear (N even, tip corners at +-TIP_LAND pitch around each tooth centre on the tip
+      circle): w in [D_tip cos(g p), D_tip], g = 0.5 - TIP_LAND the half gap between teeth in
+      pitches, p = 2 pi / N. If N % 4 == 0, theta + 90 deg is a whole number of pitches away:
+      both in that range. Otherwise it is half a pitch away and the widths cross at
+      delta* = max(TIP_LAND, 0.5 - 2 TIP_LAND) / 2 pitches: major in [D_tip cos(delta* p),
+      D_tip], minor in [D_tip cos(g p), D_tip cos(delta* p)].
+    - Screws are elongated and mirror-symmetric, so the axes are along and across the shaft.
+      Resting tilted by a = screw_tilt (see there), the length seen from above runs from the
+      head's outer face to the top of the tip face: major in [L cos a + r_tip sin a,
+      L cos a + (r_tip + AF/2) sin a] with L = head height + shaft length, r_tip the tip-face
+      radius; the low end drops the head face's lower half (seen at a grazing angle only).
+      The width is the head's across-corners (corners sit at the axis height): minor = AC.
+
+    The ranges are geometric: they hold for camera rays up to VIEW_ANGLE_LIMIT (30 deg) off
+    vertical (the loader rejects parts that would hide a footprint edge from such rays, e.g. a
+    flange behind its hex). A measurement from pixels loses up to one pixel's ground size
+    (depth / fx, ~0.94 mm at 0.6 m and fx = 640) of spread on each side.
+    """
+    d = spec.dims
+    if spec.coarse == "nut":
+        if d["flange_diameter"] > 0:
+            big = d["flange_diameter"]
+            band = (big * math.cos(math.pi / NUT_SEGMENTS), big)
+            return band, band
+        af = d["across_flats"]
+        ac = 2 * af / math.sqrt(3)
+        mid = ac * math.cos(math.radians(15.0))
+        return (mid, ac), (af, mid)
+    if spec.coarse == "gear":
+        tip = d["tip_diameter"]
+        pitch = 2 * math.pi / spec.teeth
+        w_min = tip * math.cos((0.5 - TIP_LAND) * pitch)
+        if spec.teeth % 4 == 0:
+            return (w_min, tip), (w_min, tip)
+        cross = tip * math.cos(max(TIP_LAND, 0.5 - 2 * TIP_LAND) / 2 * pitch)
+        return (cross, tip), (w_min, cross)
+    a = screw_tilt(spec)
+    af = d["head_across_flats"]
+    length = d["head_height"] + d["shaft_length"]
+    r_tip = d["shaft_diameter"] / 2 - d["tip_chamfer"]
+    lo = length * math.cos(a) + r_tip * math.sin(a)
+    ac = 2 * af / math.sqrt(3)
+    return (lo, lo + af / 2 * math.sin(a)), (ac, ac)
+
+
+# ----------------------------------------------------------------------------- MuJoCo
+
+
+@dataclass(frozen=True)
+class PartMJCF:
+    """MJCF fragments of one part instance.
+
+    `mesh_asset` (`<mesh name="mesh_<class>">`) and `material_asset` go inside `<asset>` once per
+    model (instances of a class share the mesh; dedupe by `mesh_name` / `material_name`);
+    `body` goes inside `<worldbody>` once per instance (body, free joint, mesh geom).
+    """
+
+    mesh_asset: str
+    material_asset: str
+    body: str
+    mesh_name: str
+    material_name: str
+    geom_name: str
+    joint_name: str
+    mass: float
+
+    @property
+    def asset(self) -> str:
+        """Both `<asset>`-level elements (mesh and material) for a model holding one such instance."""
+        return f"{self.mesh_asset}\n{self.material_asset}"
+
+
+def _fmt(values: np.ndarray) -> str:
+    return " ".join(f"{x:.9g}" for x in np.asarray(values).ravel())
+
+
+def _check_name(kind: str, name: str) -> str:
+    if not isinstance(name, str) or not _NAME_RE.match(name):
+        raise ValueError(f"{kind} {name!r} is not a valid MJCF name: use letters, digits, '_', '.', '-'")
+    return name
+
+
+def part_mesh_xml(spec: PartSpec) -> str:
+    """`<asset>`-level `<mesh name="mesh_<class>">` with the part-frame vertices (m) and faces."""
+    mesh = part_mesh(spec)
+    return f'<mesh name="mesh_{spec.name}" inertia="exact" vertex="{_fmt(mesh.vertices)}" face="{_fmt(mesh.faces)}"/>'
+
+
+def part_material_xml(spec: PartSpec, material_name: str | None = None) -> str:
+    """`<asset>`-level `<material>` in the class colour, matte like printed PLA."""
+    mat = load_material()
+    name = _check_name("material_name", material_name or f"mat_{spec.name}")
+    r, g, b, a = spec.rgba
+    return (f'<material name="{name}" rgba="{r:.4g} {g:.4g} {b:.4g} {a:.4g}" '
+            f'specular="{mat.specular:.4g}" shininess="{mat.shininess:.4g}" reflectance="0"/>')
+
+
+def part_mjcf(spec: PartSpec, body_name: str, pos: Sequence[float], quat: Sequence[float],
+              material_name: str | None = None) -> PartMJCF:
+    """MJCF for one instance of `spec`: a free body `body_name` at `pos` (3,) m with
+    orientation `quat` (w, x, y, z) of its `part` frame in the parent frame.
+
+    The geom is `f"{body_name}_geom"`, the joint `f"{body_name}_joint"`. Mass is the mesh
+    volume x PLA density x infill factor; the body's inertial is given explicitly (com at the
+    body origin, full inertia tensor) and the geom also carries the mass, so a compiler with
+    `inertiafromgeom="true"` gets the same numbers from the exact mesh inertia. Friction is
+    the data file's (PLA on wood); condim 4 adds torsional friction so dropped parts stop
+    spinning. MuJoCo collides the mesh by its convex hull, which is what the rest pose uses.
+    """
+    _check_name("body_name", body_name)
+    p = np.asarray(pos, dtype=np.float64)
+    q = np.asarray(quat, dtype=np.float64)
+    if p.shape != (3,) or not np.all(np.isfinite(p)):
+        raise ValueError(f"pos must be 3 finite metres, got {pos!r}")
+    if q.shape != (4,) or not np.all(np.isfinite(q)) or np.linalg.norm(q) < 1e-9:
+        raise ValueError(f"quat must be a nonzero (w, x, y, z), got {quat!r}")
+    q = q / np.linalg.norm(q)
+    material = load_material()
+    mat_name = _check_name("material_name", material_name or f"mat_{spec.name}")
+    mass = part_mass(spec, material)
+    inertia = part_inertia(spec, material)
+    full = [inertia[0, 0], inertia[1, 1], inertia[2, 2], inertia[0, 1], inertia[0, 2], inertia[1, 2]]
+    geom, joint = f"{body_name}_geom", f"{body_name}_joint"
+    body = (
+        f'<body name="{body_name}" pos="{_fmt(p)}" quat="{_fmt(q)}">\n'
+        f'  <freejoint name="{joint}"/>\n'
+        f'  <inertial pos="0 0 0" mass="{mass:.9g}" fullinertia="{_fmt(np.asarray(full))}"/>\n'
+        f'  <geom name="{geom}" type="mesh" mesh="mesh_{spec.name}" material="{mat_name}" '
+        f'mass="{mass:.9g}" friction="{_fmt(np.asarray(material.friction))}" condim="4"/>\n'
+        f'</body>'
+    )
+    return PartMJCF(part_mesh_xml(spec), part_material_xml(spec, mat_name), body, f"mesh_{spec.name}",
+                    mat_name, geom, joint, mass)
