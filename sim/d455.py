@@ -92,30 +92,33 @@ class DepthNoiseModel:
         return np.asarray(z_m) ** 2 * self.subpixel_rms / (self.depth_focal_px(width) * self.baseline_m)
 
     def occlusion_shadow(self, depth_m: np.ndarray) -> np.ndarray:
-        """Boolean mask of pixels hidden from the right imager (left-reference stereo)."""
+        """Boolean mask of pixels hidden from the right imager (left-reference stereo).
+
+        Pixel x is hidden when some pixel k >= 1 columns to its right has a disparity larger by
+        at least k. With g[x] = max_k (disp[x + k] - k), computed right to left as
+        g[x] = max(disp[x + 1], g[x + 1]) - 1, that is g[x] >= disp[x].
+        """
         h, w = depth_m.shape
         f = self.depth_focal_px(w)
-        with np.errstate(divide="ignore"):
-            disp = np.where(depth_m > 0, f * self.baseline_m / np.maximum(depth_m, 1e-6), 0.0)
-        max_shift = int(np.ceil(np.nanmax(disp) - np.nanmin(disp[disp > 0]))) if np.any(disp > 0) else 0
-        shadow = np.zeros_like(depth_m, dtype=bool)
-        for k in range(1, min(max_shift, w - 1) + 1):
-            # a pixel k columns to the right whose disparity is larger by >= k covers this one
-            shadow[:, :-k] |= (disp[:, k:] - disp[:, :-k]) >= k
-        return shadow
+        disp = np.where(depth_m > 0, f * self.baseline_m / np.maximum(depth_m, 1e-6), 0.0)
+        g = np.full((h, w), -np.inf)
+        for x in range(w - 2, -1, -1):
+            g[:, x] = np.maximum(disp[:, x + 1], g[:, x + 1]) - 1.0
+        return (g >= disp) & (disp > 0)
 
     def apply(self, depth_m: np.ndarray, rgb: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """Noisy (depth float32 m with 0 = invalid, rgb uint8) from clean rendered ones."""
         h, w = depth_m.shape
-        z = depth_m.astype(np.float64)
+        z = depth_m.astype(np.float32)
         valid = (z >= self.min_z_m) & (z <= self.max_z_m)
         valid &= ~self.occlusion_shadow(z)
-        lum = (rgb.astype(np.float64) @ np.array([0.299, 0.587, 0.114])) / 255.0
-        p_dark = np.clip((self.dark_luminance - lum) / self.dark_luminance, 0.0, 1.0) * self.dark_dropout_max
-        valid &= rng.random((h, w)) >= p_dark
-        valid &= rng.random((h, w)) >= self.speckle_dropout
-        noisy = z + rng.standard_normal((h, w)) * self.axial_sigma_m(z, w)
+        lum = (rgb @ np.array([0.299, 0.587, 0.114], dtype=np.float32)) / 255.0
+        p_drop = np.clip((self.dark_luminance - lum) / self.dark_luminance, 0.0, 1.0) * self.dark_dropout_max
+        p_drop = 1.0 - (1.0 - p_drop) * (1.0 - self.speckle_dropout)
+        valid &= rng.random((h, w), dtype=np.float32) >= p_drop
+        noisy = z + rng.standard_normal((h, w), dtype=np.float32) * self.axial_sigma_m(z, w).astype(np.float32)
         noisy = np.round(noisy / self.depth_unit_m) * self.depth_unit_m
         out_depth = np.where(valid, noisy, 0.0).astype(np.float32)
-        out_rgb = np.clip(rgb.astype(np.float64) + rng.standard_normal(rgb.shape) * self.rgb_noise_dn, 0, 255)
+        grain = rng.standard_normal(rgb.shape, dtype=np.float32) * self.rgb_noise_dn
+        out_rgb = np.clip(rgb + grain, 0, 255)
         return out_depth, out_rgb.astype(np.uint8)

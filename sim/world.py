@@ -149,8 +149,8 @@ def world_xml(spec: WorldSpec) -> tuple[str, dict[str, bytes], ArmMJCF | None, d
         body_xml.append(b_body)
         assets.update(b_files)
     sw, sh = spec.scene_camera_resolution
-    scene_intr = Intrinsics(fx=0.75 * sw, fy=0.75 * sw, cx=(sw - 1) / 2, cy=(sh - 1) / 2, width=sw, height=sh)
-    scene_cam = camera_xml(SCENE_CAMERA, _look_at(np.array([1.15, -1.35, 0.95]), np.array([-0.05, -0.35, 0.1])),
+    scene_intr = Intrinsics(fx=0.62 * sw, fy=0.62 * sw, cx=(sw - 1) / 2, cy=(sh - 1) / 2, width=sw, height=sh)
+    scene_cam = camera_xml(SCENE_CAMERA, _look_at(np.array([1.3, -1.55, 1.2]), np.array([-0.05, -0.3, 0.3])),
                            scene_intr)
     offw = max(w, sw, 1280)
     offh = max(h, sh, 720)

@@ -1,0 +1,71 @@
+"""`caliper-cell scene`: build a seeded simulated scene and save what the wrist camera sees."""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "scene", help="render a seeded simulated scene (RGB, depth, ground truth) to a folder",
+        description="Drop parts on the simulated table by seed, settle them with physics, and save the wrist "
+                    "camera's RGB (PNG), depth (16-bit PNG, millimetres), instance ids, an outside view and "
+                    "the ground truth (JSON). No hardware needed.")
+    p.add_argument("--seed", type=int, default=0, help="scene seed (default 0)")
+    p.add_argument("--parts", default=None,
+                   help="comma-separated class names (default: one of the paper's deployment scenes, by seed)")
+    p.add_argument("--resolution", default="1280x720", help="wrist camera WxH, 16:9 (default 1280x720)")
+    p.add_argument("--no-noise", action="store_true", help="save clean renders (no depth-noise model)")
+    p.add_argument("--out", type=Path, default=Path("runs/scene"), help="output folder (default runs/scene)")
+    p.add_argument("--report", type=Path, default=None, help="write a JSON summary to this file")
+    p.set_defaults(func=run)
+
+
+def parse_resolution(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError as err:
+        raise SystemExit(f"--resolution must look like 1280x720, got {text!r}") from err
+    return w, h
+
+
+def run(args: argparse.Namespace) -> int:
+    import cv2
+
+    from cell.report import write_report
+    from sim.d455 import DepthNoiseModel
+    from sim.scenes import PAPER_SCENES, generate_scene
+    from sim.sim_camera import SimCamera
+    from sim.world import SCENE_CAMERA, SceneError
+
+    classes = args.parts.split(",") if args.parts else list(PAPER_SCENES[args.seed % len(PAPER_SCENES)])
+    try:
+        scene = generate_scene(classes, np.random.default_rng(args.seed), seed=args.seed,
+                               resolution=parse_resolution(args.resolution))
+    except (SceneError, ValueError) as err:
+        raise SystemExit(f"caliper-cell scene: {err}") from err
+    cam = SimCamera(scene.world, np.random.default_rng(args.seed + 1),
+                    noise=None if args.no_noise else DepthNoiseModel())
+    cam.start()
+    frame = cam.capture()
+    out = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(out / "rgb.png"), cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))
+    cv2.imwrite(str(out / "depth.png"), np.round(frame.depth * 1000).astype(np.uint16))
+    cv2.imwrite(str(out / "instance_ids.png"), (frame.meta["instance_ids"].astype(np.int32) + 1).astype(np.uint16))
+    outside, _, _ = scene.world.render(SCENE_CAMERA, depth=False, segmentation=False)
+    cv2.imwrite(str(out / "outside_view.png"), cv2.cvtColor(outside, cv2.COLOR_RGB2BGR))
+    truth = {
+        "seed": args.seed, "intrinsics": frame.intrinsics.to_dict(), "q_rad": frame.q.tolist(),
+        "T_world_cam": frame.meta["T_world_cam"].tolist(),
+        "parts": [{"index": t.index, "class": t.cls, "coarse": t.coarse, "T_world_part": t.T_world_part.tolist(),
+                   "visible_fraction": t.visible_fraction} for t in scene.truths],
+        "depth_png": "uint16 millimetres, 0 = invalid", "instance_ids_png": "uint16, 0 = no part, k + 1 = part k",
+    }
+    (out / "truth.json").write_text(json.dumps(truth, indent=2))
+    print(f"scene seed {args.seed}: {len(scene.truths)} parts ({', '.join(classes)}) -> {out}/")
+    write_report(args.report, {"seed": args.seed, "parts": classes, "out_dir": str(out)})
+    return 0
