@@ -11,7 +11,7 @@ Frames (see ../shared/DESIGN.md for the `T_a_b` convention):
   identity with +z up; the table plane is z = -rest_height(spec). Nuts and gears lie flat,
   so `part` is `canon` shifted. A screw lies on its side on a head flat, but with its tip
   resting on the table too (its centre of mass lies beyond the head), so its axis dips from
-  +x towards -z by `screw_tilt(spec)` (5-11 degrees for this inventory): exactly the pose a
+  +x towards -z by `screw_tilt(spec)` (3.5-9.4 degrees for this inventory): exactly the pose a
   real screw and the MuJoCo convex-hull contact take.
 """
 from __future__ import annotations
@@ -27,14 +27,14 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from perception.frames import COARSE_LABELS
 from sim.meshes import Mesh, MeshError, loft_rings, mass_properties, mesh_volume, most_stable_rest
 
 __all__ = [
     "FORMAT_VERSION", "Material", "Mesh", "PROBE_CLASSES", "PartDataError", "PartMJCF", "PartSpec",
     "TRAINING_CLASSES", "UnknownPart", "footprint_extents", "get_part", "load_material", "load_parts",
     "mesh_volume", "part_inertia", "part_mass", "part_material_xml", "part_mesh", "part_mesh_xml", "part_mjcf",
-    "part_names", "rest_height",
-    "screw_tilt", "T_part_canon",
+    "part_names", "rest_height", "screw_tilt", "T_part_canon",
 ]
 
 FORMAT_VERSION = 1
@@ -98,6 +98,12 @@ class PartSpec:
     rgba: tuple[float, float, float, float]
     dims: Mapping[str, float] = field(hash=False)
     teeth: int = 0
+
+    def __post_init__(self) -> None:
+        if self.coarse not in COARSE_LABELS:
+            raise PartDataError(f"{self.name}: coarse label must be one of {COARSE_LABELS}, got {self.coarse!r}")
+        # freeze a private copy: specs are cache keys for their meshes
+        object.__setattr__(self, "dims", MappingProxyType({k: float(v) for k, v in self.dims.items()}))
 
     def dim(self, key: str) -> float:
         """One dimension in metres; raises PartDataError naming the class and the known keys."""
@@ -504,6 +510,8 @@ def footprint_extents(spec: PartSpec) -> tuple[tuple[float, float], tuple[float,
       L cos a + (r_tip + AF/2) sin a] with L = head height + shaft length, r_tip the tip-face
       radius; the low end drops the head face's lower half (seen at a grazing angle only).
       The width is the head's across-corners (corners sit at the axis height): minor = AC.
+    (Perspective makes the visible half of the shaft asymmetric, which can turn the PCA axes
+    by a degree or so and widen the minor spread by up to ~0.6 % at 30 deg off vertical.)
 
     The ranges are geometric: they hold for camera rays up to VIEW_ANGLE_LIMIT (30 deg) off
     vertical (the loader rejects parts that would hide a footprint edge from such rays, e.g. a
