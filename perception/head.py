@@ -74,12 +74,15 @@ def _index_by_class(labels: np.ndarray) -> dict:
 
 
 def train_head(support_feats: np.ndarray, support_labels: np.ndarray, query_feats: np.ndarray,
-               query_labels: np.ndarray, config: EpisodeConfig = EpisodeConfig(), progress: bool = True):
+               query_labels: np.ndarray, config: EpisodeConfig = EpisodeConfig(), progress: bool = True,
+               num_threads: int = 1):
     """Train the head on backbone features; returns (torch head, per-episode losses (E,)).
 
     support_feats (Ns, D) from rendered views, query_feats (Nq, D) from real images; labels are
     class ids (any hashable numpy values). Only classes present in both pools take part.
-    Deterministic for a given config.seed (numpy Generator for sampling, seeded torch init)."""
+    Deterministic for a given config.seed (numpy Generator for sampling, seeded torch init) and
+    thread count; num_threads=1 by default: the episodes are tiny and thread hand-off dominates
+    (measured 50x slower with 2 threads on a shared 2-core machine)."""
     import torch
     from tqdm import tqdm
 
@@ -93,6 +96,18 @@ def train_head(support_feats: np.ndarray, support_labels: np.ndarray, query_feat
     classes = sorted(set(s_idx) & set(q_idx))
     if len(classes) < 2:
         raise HeadError(f"episodes need >= 2 classes present in both pools, found {len(classes)}")
+    prev_threads = torch.get_num_threads()
+    torch.set_num_threads(num_threads)
+    try:
+        return _train(sf, sl, qf, ql, s_idx, q_idx, classes, config, progress)
+    finally:
+        torch.set_num_threads(prev_threads)
+
+
+def _train(sf, sl, qf, ql, s_idx, q_idx, classes, config: EpisodeConfig, progress: bool):
+    import torch
+    from tqdm import tqdm
+
     rng = np.random.default_rng(config.seed)
     head = build_head(sf.shape[1], config.seed)
     opt = torch.optim.AdamW(head.parameters(), lr=config.lr, weight_decay=config.weight_decay)
