@@ -6,7 +6,7 @@ Both the Pinocchio model (motion/) and the MuJoCo arm (sim/) are generated from 
 from __future__ import annotations
 
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
 from importlib import resources
 
@@ -41,10 +41,13 @@ class ArmSpec:
     link_radius: np.ndarray
     payload_kg: float
     reach_m: float
+    theta_offset: np.ndarray = field(default_factory=lambda: np.zeros(N_JOINTS))
 
-    def dh_transform(self, i: int, q_i: float) -> np.ndarray:
-        """4x4 T_{i-1,i} of joint i (0-based) at angle q_i (rad)."""
-        ct, st = np.cos(q_i), np.sin(q_i)
+    def fixed_link_transform(self, i: int) -> np.ndarray:
+        """The constant part Rz(theta_offset_i) Tz(d_i) Tx(a_i) Rx(alpha_i) of link i (what
+        follows the joint rotation). theta_offset is zero in the published rows; a robot's
+        factory calibration (sim/factory_calibration.py) makes it a fraction of a milliradian."""
+        ct, st = np.cos(self.theta_offset[i]), np.sin(self.theta_offset[i])
         ca, sa = np.cos(self.alpha[i]), np.sin(self.alpha[i])
         return np.array([
             [ct, -st * ca, st * sa, self.a[i] * ct],
@@ -53,9 +56,11 @@ class ArmSpec:
             [0.0, 0.0, 0.0, 1.0],
         ])
 
-    def fixed_link_transform(self, i: int) -> np.ndarray:
-        """The constant part Tz(d_i) Tx(a_i) Rx(alpha_i) of link i (what follows the joint rotation)."""
-        return self.dh_transform(i, 0.0)
+    def dh_transform(self, i: int, q_i: float) -> np.ndarray:
+        """4x4 T_{i-1,i} = Rz(q_i) * fixed_link_transform(i) of joint i (0-based) at angle q_i (rad)."""
+        c, s = np.cos(q_i), np.sin(q_i)
+        Rz = np.array([[c, -s, 0.0, 0.0], [s, c, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+        return Rz @ self.fixed_link_transform(i)
 
     def within_limits(self, q: np.ndarray, tol: float = 0.0) -> bool:
         q = np.asarray(q, dtype=float)

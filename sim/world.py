@@ -57,6 +57,7 @@ class WorldSpec:
 
     arm: str = "ur5e"
     with_arm: bool = True
+    true_arm: ArmSpec | None = None  # the robot's own (calibrated) kinematics; None = nominal row
     resolution: tuple[int, int] = (640, 360)
     T_world_base: np.ndarray = field(default_factory=lambda: np.eye(4))
     T_flange_cam: np.ndarray = field(default_factory=lambda: d455.TRUE_T_FLANGE_CAM.copy())
@@ -125,7 +126,7 @@ def world_xml(spec: WorldSpec) -> tuple[str, dict[str, bytes], ArmMJCF | None, d
     asset_xml, body_xml, act_xml, assets = [spec.workcell.assets_xml(), ARM_MATERIALS], [], "", {}
     arm = None
     if spec.with_arm:
-        arm = arm_mjcf(load_arm_spec(spec.arm), spec.T_world_base, spec.T_flange_tcp,
+        arm = arm_mjcf(spec.true_arm or load_arm_spec(spec.arm), spec.T_world_base, spec.T_flange_tcp,
                        flange_children=_wrist_camera_xml(spec.T_flange_cam, intr))
         body_xml.append(arm.body)
         act_xml = arm.actuators
@@ -207,7 +208,7 @@ class SimWorld:
             raise SceneError(f"MuJoCo rejected the generated world: {err}") from err
         self.xml = xml
         self.data = mujoco.MjData(self.model)
-        self.arm_spec: ArmSpec | None = load_arm_spec(spec.arm) if spec.with_arm else None
+        self.arm_spec: ArmSpec | None = (spec.true_arm or load_arm_spec(spec.arm)) if spec.with_arm else None
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
         m = self.model
         if spec.with_arm:

@@ -93,3 +93,24 @@ def test_servo_torque_is_limited():
     rng = world.model.actuator_forcerange[world.arm_act_ids]
     assert np.all(np.abs(world.data.actuator_force[world.arm_act_ids]) <= rng[:, 1] + 1e-9)
     assert np.isclose(abs(world.data.actuator_force[world.arm_act_ids][0]), rng[0, 1])
+
+
+def test_simulated_robot_carries_its_factory_calibration():
+    """The sim arm follows its own (perturbed) DH row: millimetres from nominal at the flange."""
+    from sim.factory_calibration import default_true_arm
+
+    nominal = load_arm_spec("ur5e")
+    true_arm = default_true_arm(nominal)
+    world = build_world(WorldSpec(resolution=(320, 180), true_arm=true_arm))
+    rng = np.random.default_rng(3)
+    offsets = []
+    for _ in range(50):
+        q = rng.uniform(-np.pi, np.pi, 6)
+        world.set_arm_q(q)
+        T_mj = world.site_pose("flange")
+        T_true = np.eye(4)
+        for i in range(6):
+            T_true = T_true @ true_arm.dh_transform(i, q[i])
+        assert np.linalg.norm(T_mj[:3, 3] - T_true[:3, 3]) < 1e-9
+        offsets.append(np.linalg.norm(T_mj[:3, 3] - textbook_ur_fk(nominal.d, nominal.a, nominal.alpha, q)[:3, 3]))
+    assert 0.3e-3 < np.median(offsets) < 3e-3
