@@ -1,0 +1,535 @@
+"""The simulated UR controller: the MuJoCo arm in a 500 Hz real-time loop behind the UR protocols.
+
+`Controller.run()` starts the RTDE (30004), dashboard (29999) and script (30003) servers on a
+loopback address and steps the arm every 2 ms of wall-clock time: the running control program
+(interpreter.py) turns register commands into joint reference generators (motions.py), the
+reference is checked against the arm's limits, fed to the MuJoCo joint servos with model
+feed-forward, and the resulting state is published to every RTDE client. The loop sleeps between
+cycles; it exits when its parent process goes away, after an idle timeout, on SIGTERM/SIGINT or on
+the dashboard `shutdown`.
+
+Frames and units: joint vectors (6,) rad; poses are UR pose vectors of the TCP in the UR `base`
+frame (m, axis-angle rad), with the TCP offset the controller holds (flange by default, `setTcp`).
+"""
+from __future__ import annotations
+
+import collections
+import logging
+import math
+import os
+import threading
+import time
+
+import numpy as np
+
+from motion import ArmModel
+from motion.transforms import pose_vector_from_T
+from sim.layout import HOME_Q
+from sim.ur_controller.dashboard import DashboardServer
+from sim.ur_controller.interpreter import ControlScript, ScriptFault, is_rtde_control_script, register_offsets
+from sim.ur_controller.motions import Hold, Motion, MotionFault, Stop
+from sim.ur_controller.net import require_loopback
+from sim.ur_controller.rtde_server import RtdeServer
+from sim.ur_controller.script_server import ScriptServer
+from sim.ur_controller.snapshot import Snapshot, output_getter
+from sim.ur_controller.states import (JOINT_MODE_FOR_ROBOT_MODE, ROBOT_STATUS_POWER_ON,
+                                      ROBOT_STATUS_PROGRAM_RUNNING, RobotMode, RuntimeState, SafetyMode,
+                                      safety_status_bits)
+
+log = logging.getLogger(__name__)
+
+CONTROLLER_VERSION = (5, 11, 1, 108318)     # PolyScope 5.11: e-Series, so clients pick 500 Hz
+DT = 0.002                                  # the e-Series control period (= sim PHYSICS_DT)
+PROTECTIVE_STOP_DECEL = 10.0                # rad/s^2, braking of a (category 2) protective stop
+PROGRAM_STOP_DECEL = 4.0                    # rad/s^2, braking when a program ends or is stopped
+FOLLOWING_ERROR_LIMIT = 0.1                 # rad: |q - q_ref| above this is a protective stop
+PROGRAM_START_DELAY_S = 0.05                # a real controller compiles the script first
+LIFETIME_CHECK_S = 0.25
+MAX_CATCH_UP_S = 0.05                       # behind by more than this: resynchronise the clock
+HISTORY_CYCLES = 1000
+GRAVITY = np.array([0.0, 0.0, 9.81])
+
+
+class Controller:
+    """A loopback UR e-Series controller backed by the MuJoCo arm (see the module docstring).
+
+    Public attributes read by the servers: `robot_mode`, `safety_mode`, `runtime_state`,
+    `program_running`; the registers `input_int`, `input_double`, `output_int`, `output_double`.
+    """
+
+    controller_version = CONTROLLER_VERSION
+    dt = DT
+
+    def __init__(self, host: str = "127.0.0.1", arm: str = "ur5e", q_initial: np.ndarray | None = None,
+                 T_flange_tcp: np.ndarray | None = None, idle_timeout_s: float = 300.0,
+                 parent_pid: int | None = None, protective_stop_hold_s: float = 5.0,
+                 ports: tuple[int, int, int] = (30004, 29999, 30003)) -> None:
+        from sim.world import WorldSpec, build_world
+
+        self.host = require_loopback(host)
+        self.world = build_world(WorldSpec(arm=arm, resolution=(320, 180)))
+        self.spec = self.world.arm_spec
+        self.model = ArmModel(self.spec, T_flange_tcp=T_flange_tcp)
+        self.qd_max = self.spec.qd_max.copy()
+        q0 = np.array(HOME_Q if q_initial is None else q_initial, dtype=float)
+        if q0.shape != (6,) or not self.spec.within_limits(q0):
+            raise ValueError(f"initial joint vector {q0.tolist()} is not 6 values within the "
+                             f"{arm} joint limits")
+        self.world.set_arm_q(q0)
+        self.idle_timeout_s = float(idle_timeout_s)
+        self.parent_pid = parent_pid
+        self._initial_ppid = os.getppid()
+        self.protective_stop_hold_s = float(protective_stop_hold_s)
+
+        self.lock = threading.RLock()
+        self.robot_mode = int(RobotMode.RUNNING)
+        self.safety_mode = int(SafetyMode.NORMAL)
+        self.runtime_state = int(RuntimeState.STOPPED)
+        self.fault_text = ""
+        self._protective_stop_at = -math.inf
+        self.script: ControlScript | None = None
+        self._pending_program: tuple[float, int, int] | None = None
+        self.input_int = [0] * 48
+        self.input_double = [0.0] * 48
+        self.output_int = [0] * 48
+        self.output_double = [0.0] * 48
+        self.input_bits = 0
+        self.output_bits = 0
+        self.digital_out_bits = 0
+        self._input_owner: dict[str, int] = {}
+        self.speed_fraction = 1.0
+        self.speed_slider_mask = 0
+        self.payload_kg = 0.0
+        self.payload_cog = [0.0, 0.0, 0.0]
+        self.target_waypoint = np.zeros(6)
+        self._watchdog: tuple[float, str] | None = None
+        self._last_kick: dict[str, float] = {}
+
+        self.q_ref = q0.copy()
+        self.qd_ref = np.zeros(6)
+        self.qdd_ref = np.zeros(6)
+        self.motion: Motion = Hold(q0)
+        self._history: collections.deque = collections.deque([q0.copy()], maxlen=HISTORY_CYCLES)
+        self.sim_time = 0.0
+        self._prev_qd = np.zeros(6)
+        self._prev_elbow = np.zeros(3)
+        self.snapshot = Snapshot()
+        self.overruns = 0
+        self._shutdown = threading.Event()
+        self.shutdown_reason = ""
+        self._last_activity = time.monotonic()
+
+        rtde_port, dashboard_port, script_port = ports
+        self.rtde = RtdeServer(self, self.host, rtde_port)
+        self.dashboard = DashboardServer(self, self.host, dashboard_port)
+        self.script_server = ScriptServer(self, self.host, script_port)
+        self._publish_state(0.0)
+
+    # ------------------------------------------------------------------ read-only views
+    @property
+    def q_actual(self) -> np.ndarray:
+        return self.world.arm_q()
+
+    @property
+    def program_running(self) -> bool:
+        return self.runtime_state == RuntimeState.PLAYING
+
+    # ------------------------------------------------------------------ server callbacks
+    def touch(self) -> None:
+        self._last_activity = time.monotonic()
+
+    def output_getter(self, name: str):
+        return output_getter(name)
+
+    def claim_inputs(self, conn_id: int, names: list[str]) -> list[str]:
+        """Own `names` for connection conn_id; returns those another connection already owns."""
+        with self.lock:
+            busy = [n for n in names if self._input_owner.get(n, conn_id) != conn_id]
+            if not busy:
+                for n in names:
+                    self._input_owner[n] = conn_id
+            return busy
+
+    def release_inputs(self, conn_id: int) -> None:
+        with self.lock:
+            for n in [n for n, c in self._input_owner.items() if c == conn_id]:
+                del self._input_owner[n]
+
+    def write_inputs(self, values: dict) -> None:
+        """Apply one input data package (name -> value) from an RTDE client."""
+        now = time.monotonic()
+        with self.lock:
+            for name, v in values.items():
+                self._last_kick[name] = now
+                if name.startswith("input_int_register_"):
+                    self.input_int[int(name[19:])] = int(v)
+                elif name.startswith("input_double_register_"):
+                    self.input_double[int(name[22:])] = float(v)
+                elif name.startswith("input_bit_register_"):
+                    bit = int(name[19:])
+                    self.input_bits = (self.input_bits | (1 << bit)) if v else (self.input_bits & ~(1 << bit))
+                elif name == "input_bit_registers0_to_31":
+                    self.input_bits = (self.input_bits & ~0xFFFFFFFF) | int(v)
+                elif name == "input_bit_registers32_to_63":
+                    self.input_bits = (self.input_bits & ~(0xFFFFFFFF << 32)) | (int(v) << 32)
+            if values.get("speed_slider_mask", 0) & 1 and "speed_slider_fraction" in values:
+                self.speed_fraction = float(np.clip(values["speed_slider_fraction"], 0.0, 1.0))
+                self.speed_slider_mask = 1
+            for prefix, shift in (("standard", 0), ("configurable", 8), ("tool", 16)):
+                mask = int(values.get(f"{prefix}_digital_output_mask", 0)) << shift
+                if mask:
+                    val = int(values.get(f"{prefix}_digital_output", 0)) << shift
+                    self.digital_out_bits = (self.digital_out_bits & ~mask) | (val & mask)
+
+    def program_received(self, name: str, text: str) -> None:
+        with self.lock:
+            if not is_rtde_control_script(name, text):
+                log.warning("received URScript program %r: only ur_rtde's rtde_control script is "
+                            "served by the simulated controller; ignored", name)
+                return
+            if self.robot_mode != RobotMode.RUNNING:
+                log.warning("program %r refused: robot mode is %s (power on and release the brakes)",
+                            name, RobotMode(self.robot_mode).name)
+                return
+            if self.safety_mode != SafetyMode.NORMAL:
+                log.warning("program %r refused: safety mode is %s (unlock the protective stop first)",
+                            name, SafetyMode(self.safety_mode).name)
+                return
+            if self.script is not None:
+                self._end_program("replaced by a newly uploaded program")
+            fo, io = register_offsets(text)
+            self._pending_program = (time.monotonic() + PROGRAM_START_DELAY_S, fo, io)
+            log.info("program %r received (register offsets float %d, int %d)", name, fo, io)
+
+    def primary_command(self, line: str) -> None:
+        log.warning("primary URScript command not interpreted by the simulated controller: %r", line)
+
+    # ------------------------------------------------------------------ dashboard actions
+    def stop_program(self, reason: str) -> bool:
+        with self.lock:
+            self._pending_program = None
+            if self.script is not None:
+                self._end_program(reason)
+            return True
+
+    def pause_program(self) -> bool:
+        with self.lock:
+            if self.runtime_state != RuntimeState.PLAYING:
+                return False
+            self.runtime_state = int(RuntimeState.PAUSED)
+            self._brake(PROGRAM_STOP_DECEL)
+            return True
+
+    def play_program(self) -> bool:
+        with self.lock:
+            if (self.runtime_state != RuntimeState.PAUSED or self.script is None
+                    or self.safety_mode != SafetyMode.NORMAL or self.robot_mode != RobotMode.RUNNING):
+                return False
+            self.runtime_state = int(RuntimeState.PLAYING)
+            return True
+
+    def power_on(self) -> None:
+        with self.lock:
+            if self.robot_mode in (RobotMode.POWER_OFF, RobotMode.POWER_ON):
+                self.robot_mode = int(RobotMode.IDLE)
+
+    def power_off(self) -> None:
+        with self.lock:
+            self.stop_program("power off")
+            self.robot_mode = int(RobotMode.POWER_OFF)
+            self._hold_here()
+
+    def brake_release(self) -> None:
+        with self.lock:
+            if self.robot_mode == RobotMode.IDLE:
+                self.robot_mode = int(RobotMode.RUNNING)
+                self._hold_here()
+
+    def restart_safety(self) -> None:
+        with self.lock:
+            self.safety_mode = int(SafetyMode.NORMAL)
+            self.stop_program("restart safety")
+            self.robot_mode = int(RobotMode.POWER_OFF)
+
+    def unlock_protective_stop(self) -> tuple[bool, str]:
+        with self.lock:
+            if self.safety_mode == SafetyMode.PROTECTIVE_STOP:
+                if time.monotonic() - self._protective_stop_at < self.protective_stop_hold_s:
+                    return False, (f"Cannot unlock protective stop until {self.protective_stop_hold_s:g}s after "
+                                   "occurrence. Always inspect cause of protective stop before unlocking")
+                self.safety_mode = int(SafetyMode.NORMAL)
+                self.fault_text = ""
+                self._hold_here()
+                log.info("protective stop unlocked")
+            return True, "Protective stop releasing"
+
+    def request_shutdown(self, reason: str) -> None:
+        if not self._shutdown.is_set():
+            self.shutdown_reason = reason
+            log.info("controller shutting down: %s", reason)
+        self._shutdown.set()
+
+    # ------------------------------------------------------------------ interpreter API
+    def check_joint_target(self, q: np.ndarray, what: str, protective: bool = False) -> None:
+        """Refuse (ScriptFault) or protective-stop (MotionFault) a joint target outside the limits."""
+        if not np.all(np.isfinite(q)):
+            raise ScriptFault(f"{what}: joint target {q.tolist()} is not finite")
+        if not self.spec.within_limits(q):
+            bad = int(np.argmax(np.maximum(self.spec.q_min - q, q - self.spec.q_max)))
+            msg = (f"{what}: joint {bad + 1} target {q[bad]:.4f} rad is outside "
+                   f"[{self.spec.q_min[bad]:.4f}, {self.spec.q_max[bad]:.4f}]")
+            if protective:
+                raise MotionFault(msg, protective=True)
+            raise ScriptFault(msg)
+
+    def start_move(self, motion_or_factory) -> Motion:
+        """Replace the current motion: a moving arm first brakes to rest (as killing a URScript
+        move thread does); a factory `f(q_ref)` is built from where the arm then stands."""
+        from sim.ur_controller.motions import Chain
+
+        if isinstance(motion_or_factory, Motion):
+            motion = motion_or_factory
+        elif np.any(np.abs(self.qd_ref) > 1e-9):
+            motion = Chain(Stop(self.q_ref, self.qd_ref, PROGRAM_STOP_DECEL), motion_or_factory)
+        else:
+            motion = motion_or_factory(self.q_ref.copy())
+        self.motion = motion
+        return motion
+
+    def set_streaming(self, motion: Motion, update) -> None:
+        """Make `motion` (Servo/Speed) current and apply `update(motion)`; a limit violation in the
+        new setpoint is a protective stop."""
+        try:
+            update(motion)
+        except MotionFault as err:
+            self.protective_stop(str(err))
+            return
+        self.motion = motion
+
+    def set_tcp(self, T_flange_tcp: np.ndarray) -> None:
+        self.model.tcp = T_flange_tcp
+
+    def set_watchdog(self, min_frequency_hz: float, int_offset: int) -> None:
+        reg = f"input_int_register_{int_offset}"
+        self._watchdog = (min_frequency_hz, reg) if min_frequency_hz > 0 else None
+        self._last_kick[reg] = time.monotonic()
+
+    def q_history(self, steps: int) -> np.ndarray:
+        steps = int(np.clip(steps, 0, len(self._history) - 1))
+        return self._history[-1 - steps]
+
+    def joint_torques(self) -> np.ndarray:
+        d, dofs = self.world.data, self.world.arm_dof_adr
+        return d.qfrc_actuator[dofs] + d.qfrc_applied[dofs]
+
+    def is_steady(self) -> bool:
+        return bool(np.all(np.abs(self.world.arm_qd()) < 1e-3) and self.motion.done)
+
+    def protective_stop(self, reason: str) -> None:
+        """Enter a protective stop: brake, end the program, report it in the safety words."""
+        with self.lock:
+            if self.safety_mode == SafetyMode.PROTECTIVE_STOP:
+                return
+            log.warning("PROTECTIVE STOP: %s", reason)
+            self.safety_mode = int(SafetyMode.PROTECTIVE_STOP)
+            self.fault_text = reason
+            self._protective_stop_at = time.monotonic()
+            self._pending_program = None
+            if self.script is not None:
+                self._end_program(f"protective stop: {reason}", brake=False)
+            self._brake(PROTECTIVE_STOP_DECEL)
+
+    # ------------------------------------------------------------------ internals
+    def _end_program(self, reason: str, brake: bool = True) -> None:
+        log.info("control program ended: %s", reason)
+        self.script = None
+        self.runtime_state = int(RuntimeState.STOPPED)
+        self._watchdog = None
+        if brake:
+            self._brake(PROGRAM_STOP_DECEL)
+
+    def _brake(self, decel: float) -> None:
+        self.motion = Stop(self.q_ref, self.qd_ref, decel)
+
+    def _hold_here(self) -> None:
+        q = self.world.arm_q()
+        self.q_ref, self.qd_ref, self.qdd_ref = q.copy(), np.zeros(6), np.zeros(6)
+        self.motion = Hold(q)
+
+    def _tick(self) -> None:
+        """One 2 ms control cycle (called with the lock held)."""
+        now = time.monotonic()
+        if self._pending_program is not None and now >= self._pending_program[0]:
+            _, fo, io = self._pending_program
+            self._pending_program = None
+            self.script = ControlScript(self, fo, io)
+            self.runtime_state = int(RuntimeState.PLAYING)
+        if self.script is not None and self._watchdog is not None:
+            freq, reg = self._watchdog
+            if now - self._last_kick.get(reg, now) > 1.0 / freq:
+                self._end_program(f"RTDE watchdog: {reg} not updated at {freq:g} Hz")
+        if self.script is not None and self.runtime_state == RuntimeState.PLAYING:
+            try:
+                self.script.tick()
+                if not self.script.running:
+                    self._end_program("the program ended (stop script)")
+            except ScriptFault as err:
+                self.fault_text = str(err)
+                log.warning("control program fault: %s", err)
+                self._end_program(str(err))
+            except MotionFault as err:
+                self.protective_stop(str(err))
+
+        powered = self.robot_mode == RobotMode.RUNNING
+        if powered:
+            dt_motion = DT * self.speed_fraction
+            try:
+                q_new = np.asarray(self.motion.step(dt_motion, self.q_ref, self.qd_ref), dtype=float)
+                self._check_reference(q_new)
+            except MotionFault as err:
+                self.protective_stop(str(err))
+                q_new = np.asarray(self.motion.step(dt_motion, self.q_ref, self.qd_ref), dtype=float)
+            qd_new = (q_new - self.q_ref) / DT
+            self.qdd_ref = (qd_new - self.qd_ref) / DT
+            self.q_ref, self.qd_ref = q_new, qd_new
+        else:                                   # brakes engaged: the arm holds where it is
+            self.qd_ref, self.qdd_ref = np.zeros(6), np.zeros(6)
+        self.world.command_arm(self.q_ref, self.qd_ref, self.qdd_ref)
+        self.world.step(1)
+        self.sim_time += DT
+        q = self.world.arm_q()
+        self._history.append(q)
+        deviation = np.abs(q - self.q_ref)
+        if powered and np.any(deviation > FOLLOWING_ERROR_LIMIT) and self.safety_mode == SafetyMode.NORMAL:
+            j = int(np.argmax(deviation))
+            self.protective_stop(f"joint {j + 1} deviates {deviation[j]:.3f} rad from its reference "
+                                 "(collision or overload)")
+        self._publish_state(time.monotonic() - now)
+
+    def _check_reference(self, q_new: np.ndarray) -> None:
+        if self.safety_mode != SafetyMode.NORMAL:
+            return                               # braking already
+        if not self.spec.within_limits(q_new):
+            bad = int(np.argmax(np.maximum(self.spec.q_min - q_new, q_new - self.spec.q_max)))
+            raise MotionFault(f"joint {bad + 1} position limit reached ({q_new[bad]:.4f} rad)", True)
+        qd = np.abs(q_new - self.q_ref) / DT
+        if np.any(qd > self.qd_max * 1.02):
+            j = int(np.argmax(qd / self.qd_max))
+            raise MotionFault(f"joint {j + 1} speed limit: {qd[j]:.3f} rad/s > {self.qd_max[j]:.3f}", True)
+
+    def _publish_state(self, exec_s: float) -> None:
+        q = self.world.arm_q()
+        qd = self.world.arm_qd()
+        T_tcp = self.model.fk_tcp(q)
+        J = self.model.jacobian(q, "tcp")
+        T_target = self.model.fk_tcp(self.q_ref)
+        J_target = self.model.jacobian(self.q_ref, "tcp")
+        elbow = self._elbow(q)
+        torque = self.joint_torques()
+        mode = RobotMode(self.robot_mode)
+        status = ROBOT_STATUS_POWER_ON if mode in (RobotMode.POWER_ON, RobotMode.IDLE, RobotMode.RUNNING,
+                                                   RobotMode.BACKDRIVE) else 0
+        if self.runtime_state == RuntimeState.PLAYING:
+            status |= ROBOT_STATUS_PROGRAM_RUNNING
+        qdd = (qd - self._prev_qd) / DT
+        self._prev_qd = qd
+        self.snapshot = Snapshot(
+            timestamp=self.sim_time, q=tuple(q.tolist()), qd=tuple(qd.tolist()), qdd=tuple(qdd.tolist()),
+            target_q=tuple(self.q_ref.tolist()), target_qd=tuple(self.qd_ref.tolist()),
+            target_qdd=tuple(self.qdd_ref.tolist()), torque=tuple(torque.tolist()),
+            target_torque=tuple(torque.tolist()),
+            tcp_pose=tuple(pose_vector_from_T(T_tcp).tolist()), tcp_speed=tuple((J @ qd).tolist()),
+            target_tcp_pose=tuple(pose_vector_from_T(T_target).tolist()),
+            target_tcp_speed=tuple((J_target @ self.qd_ref).tolist()),
+            tool_accelerometer=tuple((T_tcp[:3, :3].T @ GRAVITY).tolist()),
+            elbow_position=tuple(elbow.tolist()), elbow_velocity=tuple(((elbow - self._prev_elbow) / DT).tolist()),
+            robot_mode=self.robot_mode, joint_mode=(JOINT_MODE_FOR_ROBOT_MODE.get(mode, 236),) * 6,
+            safety_mode=self.safety_mode, safety_status_bits=safety_status_bits(SafetyMode(self.safety_mode)),
+            runtime_state=self.runtime_state, robot_status_bits=status,
+            speed_scaling=self.speed_fraction, target_speed_fraction=self.speed_fraction,
+            speed_slider_mask=self.speed_slider_mask, execution_time_ms=exec_s * 1e3,
+            deviation_ratio=tuple((np.abs(q - self.q_ref) / FOLLOWING_ERROR_LIMIT).tolist()),
+            payload_kg=self.payload_kg, payload_cog=tuple(self.payload_cog),
+            digital_out_bits=self.digital_out_bits, out_int=list(self.output_int),
+            out_double=list(self.output_double), in_int=list(self.input_int),
+            in_double=list(self.input_double), out_bits=self.output_bits, in_bits=self.input_bits)
+        self._prev_elbow = elbow
+
+    def _elbow(self, q: np.ndarray) -> np.ndarray:
+        T = np.eye(4)
+        for i in range(3):
+            T = T @ self.spec.dh_transform(i, q[i])
+        return T[:3, 3]
+
+    # ------------------------------------------------------------------ lifetime
+    def _parent_alive(self) -> bool:
+        if os.getppid() != self._initial_ppid:
+            return False
+        if self.parent_pid is None:
+            return True
+        try:
+            os.kill(self.parent_pid, 0)
+        except ProcessLookupError:
+            return False
+        except PermissionError:
+            return True
+        try:
+            with open(f"/proc/{self.parent_pid}/stat") as f:
+                return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+        except (OSError, IndexError):
+            return True
+
+    def _check_lifetime(self, now: float) -> None:
+        if not self._parent_alive():
+            self.request_shutdown("parent process went away")
+        busy = (self.rtde.connection_count() + self.dashboard.connection_count()
+                + self.script_server.connection_count()) > 0
+        if busy:
+            self._last_activity = now
+        elif self.idle_timeout_s > 0 and now - self._last_activity > self.idle_timeout_s:
+            self.request_shutdown(f"idle for {self.idle_timeout_s:g} s with no client")
+
+    def start_servers(self) -> None:
+        servers = [self.rtde, self.dashboard, self.script_server]
+        started = []
+        try:
+            for s in servers:
+                s.start()
+                started.append(s)
+        except OSError:
+            for s in started:
+                s.stop()
+            raise
+
+    def stop_servers(self) -> None:
+        for s in (self.rtde, self.dashboard, self.script_server):
+            s.stop()
+
+    def run(self, on_ready=None) -> str:
+        """Serve until shutdown; returns the reason. `on_ready()` is called once listening."""
+        self.start_servers()
+        if on_ready is not None:
+            on_ready()
+        t_next = time.monotonic()
+        next_check = t_next
+        try:
+            while not self._shutdown.is_set():
+                with self.lock:
+                    self._tick()
+                snap = self.snapshot
+                now = time.monotonic()
+                self.rtde.publish(snap, now)
+                if now >= next_check:
+                    next_check = now + LIFETIME_CHECK_S
+                    self._check_lifetime(now)
+                t_next += DT
+                delay = t_next - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+                elif delay < -MAX_CATCH_UP_S:
+                    self.overruns += 1
+                    t_next = time.monotonic()
+        finally:
+            self.stop_servers()
+            self.world.close()
+        return self.shutdown_reason
