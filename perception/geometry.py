@@ -143,17 +143,22 @@ def measure(depth: np.ndarray, mask: np.ndarray, intrinsics: Intrinsics,
     `reliable=False` with a reason instead.
     """
     d, m = _check_image(depth, mask, intrinsics)
-    if not m.any():
+    rows, cols = np.flatnonzero(m.any(axis=1)), np.flatnonzero(m.any(axis=0))
+    if rows.size == 0:
         return _unreliable("empty mask", 0)
-    m_eroded = erode_mask(m, params.erode_px)
+    # work inside the mask's box (+1 px so erosion sees the border): same result, far less work
+    y0, y1 = max(rows[0] - 1, 0), rows[-1] + 2
+    x0, x1 = max(cols[0] - 1, 0), cols[-1] + 2
+    m_eroded = erode_mask(m[y0:y1, x0:x1], params.erode_px)
     if not m_eroded.any():
         return _unreliable(f"mask vanishes under {params.erode_px}-px erosion (part too small in the image)", 0)
-    valid = m_eroded & (d >= params.min_depth_m) & (d <= params.max_depth_m)
-    n_valid = int(valid.sum())
-    if n_valid == 0:
+    d_box = d[y0:y1, x0:x1]
+    valid = m_eroded & (d_box >= params.min_depth_m) & (d_box <= params.max_depth_m)
+    if not valid.any():
         return _unreliable("no valid depth inside the mask (all zero, NaN or out of range)", 0)
     v, u = np.nonzero(valid)
-    z = d[v, u].astype(np.float64)
+    z = d_box[v, u].astype(np.float64)
+    v, u = v + y0, u + x0
     keep = _robust_keep(z, params.k_mad, params.floor_z_m)
     pts = backproject_pixels(u[keep], v[keep], z[keep], intrinsics)
     z_kept = z[keep]

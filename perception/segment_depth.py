@@ -28,6 +28,7 @@ class DepthSegmenterParams:
     """Thresholds in metres / pixels; see the module docstring for what each gate does."""
 
     ransac_iters: int = 200
+    ransac_points: int = 4000
     plane_tol_m: float = 0.004
     sample_stride: int = 4
     min_height_m: float = 0.003
@@ -48,20 +49,19 @@ def fit_plane_ransac(points_cam: np.ndarray, tol_m: float, iters: int,
     n_pts = len(points_cam)
     if n_pts < 3:
         return None
-    best_count, best = -1, None
-    for _ in range(iters):
-        a, b, c = points_cam[rng.choice(n_pts, 3, replace=False)]
-        n = np.cross(b - a, c - a)
-        norm = np.linalg.norm(n)
-        if norm < 1e-12:
-            continue
-        n = n / norm
-        inl = np.abs(points_cam @ n - n @ a) < tol_m
-        count = int(inl.sum())
-        if count > best_count:
-            best_count, best = count, inl
-    if best is None or best_count < 3:
+    tri = points_cam[np.stack([rng.choice(n_pts, 3, replace=False) for _ in range(iters)])]  # (iters, 3, 3)
+    normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    norms = np.linalg.norm(normals, axis=1)
+    good = norms > 1e-12
+    if not good.any():
         return None
+    normals = normals[good] / norms[good, None]
+    offsets = np.einsum("ij,ij->i", normals, tri[good, 0])
+    counts = (np.abs(points_cam @ normals.T - offsets) < tol_m).sum(axis=0)
+    k = int(np.argmax(counts))  # first best hypothesis, as in a sequential loop
+    if counts[k] < 3:
+        return None
+    best = np.abs(points_cam @ normals[k] - offsets[k]) < tol_m
     inl_pts = points_cam[best]
     centre = inl_pts.mean(axis=0)
     n = np.linalg.svd(inl_pts - centre, full_matrices=False)[2][2]
@@ -99,6 +99,14 @@ class DepthSegmenter:
                  coarse_classifier: Callable[[np.ndarray, np.ndarray], str] | None = None) -> None:
         self.params = params
         self.coarse_classifier = coarse_classifier
+        self._ray_cache = None
+
+    def _rays(self, K) -> tuple[np.ndarray, np.ndarray]:
+        """Per-pixel normalised ray coordinates (x/z, y/z), cached per intrinsics."""
+        if self._ray_cache is None or self._ray_cache[0] != K:
+            xa, ya = pixel_rays(*np.meshgrid(np.arange(K.width), np.arange(K.height)), K)
+            self._ray_cache = (K, xa.reshape(K.shape).astype(np.float32), ya.reshape(K.shape).astype(np.float32))
+        return self._ray_cache[1], self._ray_cache[2]
 
     def height_map(self, frame: RGBDFrame) -> np.ndarray | None:
         """H x W height above the fitted table plane (metres, + towards the camera; NaN where
@@ -113,12 +121,19 @@ class DepthSegmenter:
             return None
         x, y = pixel_rays(uu[ok], vv[ok], K)
         pts = np.stack([x * zs[ok], y * zs[ok], zs[ok]], axis=1)
-        plane = fit_plane_ransac(pts, p.plane_tol_m, p.ransac_iters, np.random.default_rng(p.seed))
+        rng = np.random.default_rng(p.seed)
+        sub = pts if len(pts) <= p.ransac_points else pts[rng.choice(len(pts), p.ransac_points, replace=False)]
+        plane = fit_plane_ransac(sub, p.plane_tol_m, p.ransac_iters, rng)
         if plane is None:
             return None
         n, d, _ = plane
-        xa, ya = pixel_rays(*np.meshgrid(np.arange(W), np.arange(H)), K)
-        xa, ya = xa.reshape(H, W), ya.reshape(H, W)
+        inl = np.abs(pts @ n + d) < p.plane_tol_m
+        if inl.sum() >= 3:  # least-squares refinement on every sampled inlier
+            centre = pts[inl].mean(axis=0)
+            n2 = np.linalg.svd(pts[inl] - centre, full_matrices=False)[2][2]
+            n = n2 if n2 @ n > 0 else -n2
+            d = -float(n @ centre)
+        xa, ya = self._rays(K)
         h = depth * (n[0] * xa + n[1] * ya + n[2]) + d
         return np.where(depth > 0, h, np.nan).astype(np.float32)
 
