@@ -1,0 +1,116 @@
+"""The `Arm` protocol every arm driver implements (the ur-rtde driver and the simulated arm).
+
+Units: rad, rad/s, s; poses are 4x4 T_base_* in UR's `base` frame. A driver validates every
+setpoint against the joint position and speed limits before it leaves the computer, and
+raises the typed exceptions below; the cell's state machine is the only place that decides
+what to do about them.
+"""
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from motion.trajectory import Plan
+
+
+class ArmState(enum.Enum):
+    OK = "ok"
+    MOVING = "moving"
+    PROTECTIVE_STOP = "protective_stop"
+    EMERGENCY_STOP = "emergency_stop"
+    DISCONNECTED = "disconnected"
+    FAULT = "fault"
+
+
+@dataclass(frozen=True)
+class ArmStatus:
+    """State plus a human-readable fault text ('' when none)."""
+
+    state: ArmState
+    fault: str = ""
+
+    @property
+    def ok(self) -> bool:
+        return self.state is ArmState.OK
+
+
+@dataclass(frozen=True)
+class ExecutionReport:
+    """How a streamed plan went: its duration (s), number of setpoints, the largest joint
+    tracking error during the move and the error at the end (rad)."""
+
+    duration_s: float
+    samples: int
+    max_tracking_error_rad: float
+    final_error_rad: float
+
+
+class ArmError(RuntimeError):
+    """Base of the arm's typed failures."""
+
+
+class ProtectiveStop(ArmError):
+    """The controller stopped the arm (collision, limit, operator); it needs an explicit unlock."""
+
+
+class EmergencyStop(ArmError):
+    """The emergency stop is engaged; release it on the teach pendant, then unlock."""
+
+
+class ArmDisconnected(ArmError):
+    """The connection to the controller is gone (cable, controller off, script stopped)."""
+
+
+class ArmFault(ArmError):
+    """Any other refusal or failure (a setpoint outside limits, a following error, bad state)."""
+
+
+class ExecutionTimeout(ArmError):
+    """A blocking call did not return within our own deadline."""
+
+
+@runtime_checkable
+class Arm(Protocol):
+    """A 6-DoF arm the cell can drive."""
+
+    def connect(self) -> None:
+        """Open the connection (bounded retries); raises ArmDisconnected with likely causes."""
+        ...
+
+    def close(self) -> None:
+        """Stop streaming and disconnect; idempotent and safe in `finally`."""
+        ...
+
+    def status(self) -> ArmStatus:
+        ...
+
+    def q(self) -> np.ndarray:
+        """Measured joint angles (6,) rad."""
+        ...
+
+    def tcp_pose(self) -> np.ndarray:
+        """T_base_tcp from the controller's own (calibrated) kinematics."""
+        ...
+
+    def flange_pose(self) -> np.ndarray:
+        """T_base_flange from the controller's own kinematics (TCP pose with zero TCP offset)."""
+        ...
+
+    def execute(self, plan: Plan) -> ExecutionReport:
+        """Stream the plan's setpoints at the control rate; returns when the arm is at rest."""
+        ...
+
+    def move_to(self, q_goal: np.ndarray, speed_fraction: float = 0.1) -> ExecutionReport:
+        """A slow joint move (recovery, homing)."""
+        ...
+
+    def stop(self) -> None:
+        """Controlled deceleration to rest."""
+        ...
+
+    def unlock_protective_stop(self) -> None:
+        """Clear a protective stop once the cause is removed (operator action on hardware)."""
+        ...
