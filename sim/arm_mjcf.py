@@ -75,6 +75,15 @@ def _link_geoms(spec: ArmSpec, i: int) -> str:
     return "\n".join(p.replace("/>", f' mass="{num(mass)}"/>') for p in parts)
 
 
+def _pointer_geom(T_flange_tcp: np.ndarray) -> str:
+    """The pointing tool: a thin rod from the flange face to the TCP (none for a zero offset)."""
+    tip = T_flange_tcp[:3, 3]
+    if np.linalg.norm(tip) < 1e-4:
+        return ""
+    return (f'<geom name="pointer" type="capsule" fromto="0 0 0 {vec(tip)}" size="0.006" '
+            f'rgba="0.85 0.3 0.1 1" mass="0.05" {ARM_COLLISION}/>')
+
+
 def arm_mjcf(spec: ArmSpec, T_world_base: np.ndarray, T_flange_tcp: np.ndarray,
              flange_children: str = "", gains: ServoGains = ServoGains()) -> ArmMJCF:
     """MJCF for `spec` mounted at T_world_base; `flange_children` is XML placed in the flange body
@@ -86,6 +95,7 @@ def arm_mjcf(spec: ArmSpec, T_world_base: np.ndarray, T_flange_tcp: np.ndarray,
              f'<site name="tcp" {pose_attrs(T_flange_tcp)} size="0.004" rgba="0 1 0 1" group="5"/>\n'
              f'<geom name="flange_plate" type="cylinder" size="0.032 0.004" pos="0 0 -0.004" '
              f'material="ur_metal" mass="0.05" {ARM_COLLISION}/>\n'
+             f'{_pointer_geom(T_flange_tcp)}\n'
              f'{flange_children}\n</body>')
     for i in reversed(range(6)):
         place = np.eye(4) if i == 0 else spec.fixed_link_transform(i - 1)

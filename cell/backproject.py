@@ -1,0 +1,52 @@
+"""Hand-eye back-projection: a part's mask -> a point in the base frame -> the hover pose.
+
+p_base = T_base_flange(q at capture, from the robot's own kinematics) @ T_flange_cam @ p_cam,
+with p_cam the robust centroid of the masked depth (perception.mask_centroid). The hover pose
+puts the TCP `hover_height_m` above that point with the tool z axis pointing straight down.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from motion.transforms import make_T, transform_points
+from perception.frames import RGBDFrame
+from perception.geometry import mask_centroid
+
+
+def part_point_in_base(frame: RGBDFrame, mask: np.ndarray, T_base_flange: np.ndarray,
+                       T_flange_cam: np.ndarray) -> np.ndarray:
+    """(3,) base-frame point (m) of the visible surface centroid under `mask`."""
+    p_cam = mask_centroid(frame.depth, mask, frame.intrinsics)
+    return transform_points(T_base_flange @ T_flange_cam, p_cam)[0]
+
+
+def major_axis_yaw_in_base(axes_cam: np.ndarray | None, T_base_cam: np.ndarray) -> float | None:
+    """Yaw (rad, about base z) of the part's major axis, or None when it is not known."""
+    if axes_cam is None:
+        return None
+    a = T_base_cam[:3, :3] @ np.asarray(axes_cam[0], dtype=float)
+    if np.hypot(a[0], a[1]) < 1e-6:
+        return None
+    return float(np.arctan2(a[1], a[0]))
+
+
+def hover_pose(p_base: np.ndarray, hover_height_m: float, reference_tcp: np.ndarray,
+               yaw_rad: float | None = None) -> np.ndarray:
+    """T_base_tcp hovering `hover_height_m` above p_base, tool z pointing down (-z of base).
+
+    The tool's x axis follows `yaw_rad` when given (the part's major axis, folded into +-90 deg
+    of the reference so the wrist turns the short way), otherwise the reference pose's x axis
+    projected onto the table plane.
+    """
+    if not np.all(np.isfinite(p_base)):
+        raise ValueError(f"part point {p_base} is not finite")
+    ref_x = reference_tcp[:3, 0]
+    ref_yaw = float(np.arctan2(ref_x[1], ref_x[0]))
+    if yaw_rad is None:
+        yaw = ref_yaw
+    else:
+        yaw = ref_yaw + (np.mod(yaw_rad - ref_yaw + np.pi / 2, np.pi) - np.pi / 2)
+    x = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+    z = np.array([0.0, 0.0, -1.0])
+    y = np.cross(z, x)
+    return make_T(np.column_stack([x, y, z]), np.asarray(p_base, dtype=float) + np.array([0.0, 0.0, hover_height_m]))

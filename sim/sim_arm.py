@@ -1,0 +1,273 @@
+"""`SimArm`: the `motion.arm.Arm` protocol on the MuJoCo arm, stepped in lock-step with the plan.
+
+Each plan sample (q, qd, qdd at the control period) is one servo setpoint; physics steps at 2 ms
+(several substeps for CB3's 8 ms period). The arm reports the TCP pose from its own (calibrated)
+kinematics, as a UR controller does, and joint angles with optional encoder noise.
+
+Faults can be injected for tests (`inject_*`): a protective stop at plan time t, a
+disconnection at t, a frozen joint from t. A protective stop decelerates the arm to rest at the
+joint acceleration limit and latches: nothing moves until `unlock_protective_stop()`.
+The streamed setpoints are validated against joint position/velocity limits sample by sample
+(the last line of defence after the planner's checks): the arm never receives a setpoint
+outside its limits.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import mujoco
+import numpy as np
+
+from motion.arm import (ArmDisconnected, ArmFault, ArmState, ArmStatus, ExecutionReport, ProtectiveStop)
+from motion.kinematics import ArmModel
+from motion.transforms import inv_T
+from motion.trajectory import Plan, TrajectoryPlanner
+from sim.world import PHYSICS_DT, SimWorld
+
+FOLLOWING_ERROR_LIMIT_RAD = 0.05     # a joint this far behind its setpoint is a fault (UR: "position deviates")
+START_TOLERANCE_RAD = 2e-3           # a plan must start where the arm is
+
+
+@dataclass
+class _Faults:
+    protective_stop_at: float | None = None
+    disconnect_at: float | None = None
+    frozen_joint: int | None = None
+    frozen_from: float = 0.0
+
+
+@dataclass
+class _Track:
+    max_error: float = 0.0
+    errors: list = field(default_factory=list)
+
+
+class SimArm:
+    """Simulated UR arm on `world` (with_arm=True). Units: rad, rad/s, s; poses T_base_*.
+
+    `model` is the NOMINAL kinematic model the cell plans with (for `move_to`); the physics
+    follows `world.arm_spec` (possibly factory-calibrated). `observer(t_sim)` is called every
+    `observe_every` setpoints (for recording video).
+    """
+
+    def __init__(self, world: SimWorld, model: ArmModel | None = None, control_period_s: float = 0.002,
+                 encoder_noise_rad: float = 0.0, rng: np.random.Generator | None = None,
+                 realtime: bool = False, observer: Callable[[float], None] | None = None,
+                 observe_every: int = 20):
+        if not world.spec.with_arm:
+            raise ValueError("SimArm needs a world with an arm (WorldSpec(with_arm=True))")
+        substeps = control_period_s / PHYSICS_DT
+        if abs(substeps - round(substeps)) > 1e-9 or round(substeps) < 1:
+            raise ValueError(f"control period {control_period_s} s must be a multiple of the 2 ms physics step")
+        self.world = world
+        self.model = model or ArmModel.from_name(world.spec.arm, T_flange_tcp=world.spec.T_flange_tcp)
+        self.control_period_s = control_period_s
+        self._substeps = int(round(substeps))
+        self.encoder_noise_rad = float(encoder_noise_rad)
+        self.rng = rng or np.random.default_rng(0)
+        self.realtime = realtime
+        self.observer = observer
+        self.observe_every = max(1, int(observe_every))
+        self._faults = _Faults()
+        self._state = ArmState.DISCONNECTED
+        self._fault_text = ""
+        self._connected = False
+        self.spec = world.arm_spec
+
+    # --- fault injection (tests) -------------------------------------------------------------
+    def inject_protective_stop(self, at_plan_time_s: float) -> None:
+        """Trigger a protective stop when the next executed plan reaches this time (s)."""
+        self._faults.protective_stop_at = float(at_plan_time_s)
+
+    def inject_disconnect(self, at_plan_time_s: float) -> None:
+        """Drop the connection when the next executed plan reaches this time (s)."""
+        self._faults.disconnect_at = float(at_plan_time_s)
+
+    def inject_frozen_joint(self, joint_index: int, from_plan_time_s: float = 0.0) -> None:
+        """Joint `joint_index` (0-based) stops following its setpoints (a seized joint / brake)."""
+        self._faults.frozen_joint = int(joint_index)
+        self._faults.frozen_from = float(from_plan_time_s)
+
+    # --- Arm protocol ------------------------------------------------------------------------
+    def connect(self) -> None:
+        if self._state is ArmState.DISCONNECTED or not self._connected:
+            self._connected = True
+            self._state = ArmState.OK
+            self._fault_text = ""
+            self.world.command_arm(self.world.arm_q(), np.zeros(6))
+
+    def close(self) -> None:
+        self._connected = False
+        self._state = ArmState.DISCONNECTED
+
+    def status(self) -> ArmStatus:
+        return ArmStatus(state=self._state, fault=self._fault_text)
+
+    def q(self) -> np.ndarray:
+        """Measured joint angles (rad), with the configured encoder noise."""
+        self._require_connected()
+        q = self.world.arm_q()
+        if self.encoder_noise_rad > 0:
+            q = q + self.rng.normal(0.0, self.encoder_noise_rad, 6)
+        return q
+
+    def tcp_pose(self) -> np.ndarray:
+        """T_base_tcp from the robot's own calibrated kinematics (what getActualTCPPose reports)."""
+        self._require_connected()
+        return inv_T(self.world.T_world_base()) @ self.world.site_pose("tcp")
+
+    def flange_pose(self) -> np.ndarray:
+        """T_base_flange from the robot's own kinematics (getActualTCPPose with a zero TCP offset)."""
+        self._require_connected()
+        return inv_T(self.world.T_world_base()) @ self.world.site_pose("flange")
+
+    def stop(self) -> None:
+        """Controlled stop: decelerate to rest at the joint acceleration limit."""
+        if self._connected:
+            self._decelerate()
+            if self._state is ArmState.MOVING:
+                self._state = ArmState.OK
+
+    def unlock_protective_stop(self) -> None:
+        """Operator recovery: clear a latched protective stop (the arm stays where it stopped)."""
+        self._require_connected()
+        if self._state is ArmState.PROTECTIVE_STOP:
+            self._state = ArmState.OK
+            self._fault_text = ""
+
+    def move_to(self, q_goal: np.ndarray, speed_fraction: float = 0.1) -> ExecutionReport:
+        """A slow joint move to q_goal (recovery / homing), planned with ruckig and executed."""
+        planner = TrajectoryPlanner(self.model, dt=self.control_period_s)
+        plan = planner.joint(self.world.arm_q(), np.asarray(q_goal, dtype=float), speed_fraction=speed_fraction)
+        return self.execute(plan)
+
+    def execute(self, plan: Plan) -> ExecutionReport:
+        """Stream every setpoint of `plan` (lock-step), return the tracking report.
+
+        Raises ProtectiveStop / ArmDisconnected / ArmFault; the arm is at rest afterwards in
+        every case except disconnection (the simulated controller then stops it itself).
+        """
+        self._require_connected()
+        if self._state is ArmState.PROTECTIVE_STOP:
+            raise ProtectiveStop("the arm is in a protective stop; unlock it before moving "
+                                 "(check the cell for a collision first)")
+        if self._state not in (ArmState.OK,):
+            raise ArmFault(f"the arm cannot move in state {self._state.value}: {self._fault_text}")
+        self._validate(plan)
+        self._state = ArmState.MOVING
+        track = _Track()
+        faults = self._faults
+        wall0 = time.perf_counter()
+        t_sim0 = self.world.data.time
+        q_cmd = plan.q[0]
+        for k in range(len(plan)):
+            t = plan.t[k]
+            if faults.disconnect_at is not None and t >= faults.disconnect_at:
+                faults.disconnect_at = None
+                self._decelerate()
+                self._connected = False
+                self._state = ArmState.DISCONNECTED
+                self._fault_text = f"connection lost at plan time {t:.3f} s"
+                raise ArmDisconnected(f"simulated controller connection lost at plan time {t:.3f} s")
+            if faults.protective_stop_at is not None and t >= faults.protective_stop_at:
+                faults.protective_stop_at = None
+                self._decelerate()
+                self._state = ArmState.PROTECTIVE_STOP
+                self._fault_text = f"protective stop at plan time {t:.3f} s"
+                raise ProtectiveStop(f"protective stop at plan time {t:.3f} s (segment "
+                                     f"{plan.segment_at(k).label!r}); the arm stopped and waits for unlock")
+            q_cmd, qd_cmd, qdd_cmd = plan.q[k].copy(), plan.qd[k].copy(), plan.qdd[k].copy()
+            if faults.frozen_joint is not None and t >= faults.frozen_from:
+                j = faults.frozen_joint
+                held = self.world.arm_q()[j]
+                self.world.data.qpos[self.world.arm_qpos_adr[j]] = held
+                self.world.data.qvel[self.world.arm_dof_adr[j]] = 0.0
+            self.world.command_arm(q_cmd, qd_cmd, qdd_cmd)
+            self.world.step(self._substeps)
+            if faults.frozen_joint is not None and t >= faults.frozen_from:
+                j = faults.frozen_joint
+                self.world.data.qpos[self.world.arm_qpos_adr[j]] = held
+                self.world.data.qvel[self.world.arm_dof_adr[j]] = 0.0
+                mujoco.mj_forward(self.world.model, self.world.data)
+            # the servo lands on the next sample's setpoint one period later
+            ref = plan.q[min(k + 1, len(plan) - 1)]
+            err = float(np.abs(self.world.arm_q() - ref).max())
+            track.max_error = max(track.max_error, err)
+            if err > FOLLOWING_ERROR_LIMIT_RAD:
+                self._decelerate()
+                self._state = ArmState.FAULT
+                self._fault_text = f"following error {err:.3f} rad at plan time {t:.3f} s"
+                raise ArmFault(f"joint following error {err:.3f} rad exceeds {FOLLOWING_ERROR_LIMIT_RAD} rad at "
+                               f"plan time {t:.3f} s: a joint is blocked or the arm collided")
+            contact = self._arm_contact()
+            if contact:
+                self._decelerate()
+                self._state = ArmState.PROTECTIVE_STOP
+                self._fault_text = f"collision of {contact} at plan time {t:.3f} s"
+                raise ProtectiveStop(f"collision detected ({contact}) at plan time {t:.3f} s; the arm stopped")
+            if self.observer is not None and k % self.observe_every == 0:
+                self.observer(self.world.data.time)
+            if self.realtime:
+                lag = (self.world.data.time - t_sim0) - (time.perf_counter() - wall0)
+                if lag > 0:
+                    time.sleep(lag)
+        # let the servos settle on the final setpoint (zero velocity) for a few periods
+        self.world.command_arm(plan.q[-1], np.zeros(6), np.zeros(6))
+        self.world.step(self._substeps * 10)
+        self._state = ArmState.OK
+        final_err = float(np.abs(self.world.arm_q() - plan.q[-1]).max())
+        return ExecutionReport(duration_s=plan.duration, samples=len(plan), max_tracking_error_rad=track.max_error,
+                               final_error_rad=final_err)
+
+    # --- internals ---------------------------------------------------------------------------
+    def _require_connected(self) -> None:
+        if not self._connected:
+            raise ArmDisconnected("the simulated arm is not connected; call connect()")
+
+    def _validate(self, plan: Plan) -> None:
+        spec = self.spec
+        if abs(plan.dt - self.control_period_s) > 1e-9:
+            raise ArmFault(f"plan sampled at {plan.dt} s but the arm streams every {self.control_period_s} s")
+        if not (np.all(np.isfinite(plan.q)) and np.all(np.isfinite(plan.qd))):
+            raise ArmFault("plan contains NaN/inf setpoints; nothing was sent")
+        lo, hi = self.model.q_min, self.model.q_max
+        bad = np.argwhere((plan.q < lo - 1e-9) | (plan.q > hi + 1e-9))
+        if len(bad):
+            k, j = bad[0]
+            raise ArmFault(f"setpoint {k} (t={plan.t[k]:.3f} s) puts joint {j + 1} at {plan.q[k, j]:.4f} rad, "
+                           f"outside its limits; nothing was sent")
+        fast = np.argwhere(np.abs(plan.qd) > spec.qd_max * (1 + 1e-6))
+        if len(fast):
+            k, j = fast[0]
+            raise ArmFault(f"setpoint {k} (t={plan.t[k]:.3f} s) asks joint {j + 1} for {plan.qd[k, j]:.3f} rad/s, "
+                           f"above its {spec.qd_max[j]:.3f} rad/s limit; nothing was sent")
+        start_err = float(np.abs(plan.q[0] - self.world.arm_q()).max())
+        if start_err > START_TOLERANCE_RAD:
+            raise ArmFault(f"plan starts {start_err:.4f} rad away from the arm's joints; re-plan from the current q")
+
+    def _decelerate(self) -> None:
+        """Bring the joints to rest along their current direction at the acceleration limit."""
+        w = self.world
+        q, qd = w.arm_q(), w.arm_qd()
+        acc = self.spec.qdd_max
+        dt = self.control_period_s
+        while np.abs(qd).max() > 1e-4:
+            step = np.clip(-qd, -acc * dt, acc * dt)
+            qd = qd + step
+            q = np.clip(q + qd * dt, self.spec.q_min, self.spec.q_max)
+            w.command_arm(q, qd, step / dt)
+            w.step(self._substeps)
+        w.command_arm(w.arm_q(), np.zeros(6), np.zeros(6))
+        w.step(self._substeps * 10)
+
+    def _arm_contact(self) -> str:
+        """Name of an arm/camera geom in contact with the world (table, parts), or ''."""
+        m, d = self.world.model, self.world.data
+        for i in range(d.ncon):
+            c = d.contact[i]
+            for g_arm, g_other in ((c.geom1, c.geom2), (c.geom2, c.geom1)):
+                if m.geom_contype[g_arm] == 2 and m.geom_contype[g_other] != 2:
+                    return f"{m.geom(g_arm).name} with {m.geom(g_other).name}"
+        return ""
