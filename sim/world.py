@@ -196,16 +196,34 @@ def _look_at(eye: np.ndarray, target: np.ndarray, up=np.array([0.0, 0.0, 1.0])) 
 look_at = _look_at
 
 
+def _compile(xml: str, assets: dict[str, bytes]) -> mujoco.MjModel:
+    try:
+        return mujoco.MjModel.from_xml_string(xml, assets)
+    except ValueError as err:
+        raise SceneError(f"MuJoCo rejected the generated world: {err}") from err
+
+
+def _with_home_keyframe(xml: str, model: mujoco.MjModel) -> str:
+    """`xml` plus a keyframe `home`: the arm at HOME_Q, everything else at its initial pose."""
+    from sim.layout import HOME_Q
+
+    qpos = model.qpos0.copy()
+    for i in range(6):
+        qpos[model.jnt_qposadr[model.joint(f"joint{i + 1}").id]] = HOME_Q[i]
+    key = f'<keyframe><key name="home" qpos="{vec(qpos)}"/></keyframe>\n</mujoco>'
+    return xml[: xml.rindex("</mujoco>")] + key
+
+
 class SimWorld:
     """A compiled cell world: model, data, and rendering of the wrist (or any named) camera."""
 
     def __init__(self, spec: WorldSpec):
         self.spec = spec
         xml, assets, self.arm_mjcf, self._intrinsics = world_xml(spec)
-        try:
-            self.model = mujoco.MjModel.from_xml_string(xml, assets)
-        except ValueError as err:
-            raise SceneError(f"MuJoCo rejected the generated world: {err}") from err
+        self.model = _compile(xml, assets)
+        if spec.with_arm:
+            xml = _with_home_keyframe(xml, self.model)
+            self.model = _compile(xml, assets)
         self.xml = xml
         self.data = mujoco.MjData(self.model)
         self.arm_spec: ArmSpec | None = (spec.true_arm or load_arm_spec(spec.arm)) if spec.with_arm else None

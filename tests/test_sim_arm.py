@@ -114,3 +114,16 @@ def test_simulated_robot_carries_its_factory_calibration():
         assert np.linalg.norm(T_mj[:3, 3] - T_true[:3, 3]) < 1e-9
         offsets.append(np.linalg.norm(T_mj[:3, 3] - textbook_ur_fk(nominal.d, nominal.a, nominal.alpha, q)[:3, 3]))
     assert 0.3e-3 < np.median(offsets) < 3e-3
+
+
+def test_home_keyframe_puts_the_arm_at_home():
+    import mujoco
+
+    world = build_world(WorldSpec(resolution=(320, 180)))
+    mujoco.mj_resetDataKeyframe(world.model, world.data, world.model.key("home").id)
+    np.testing.assert_allclose(world.arm_q(), HOME_Q)
+
+
+def test_zero_resolution_world_is_refused():
+    with pytest.raises(ValueError, match="positive"):
+        build_world(WorldSpec(resolution=(0, 360)))
