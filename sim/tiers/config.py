@@ -1,0 +1,113 @@
+"""What the tier generator makes: sizes, resolutions and seeds (full = the paper's shapes)."""
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass, field, replace
+
+import numpy as np
+
+from sim.parts import PROBE_CLASSES, TRAINING_CLASSES
+
+GENERATOR_VERSION = 1
+# Seed-stream index of each tier: every image draws from SeedSequence([seed, tier, unit, ...]),
+# so no two tiers (or units) share a random stream.
+TIER_STREAM = {"TV1": 1, "RENDER360": 2, "RLI12": 3, "BV2": 4, "SI10": 5, "Test": 6}
+# Test-set composition: (parts per image, number of images); 36+36+42+36+36 = 186 images,
+# 36 + 72 + 126 + 144 + 180 = 558 instances (isolated to cluttered).
+TEST_COMPOSITION = ((1, 36), (2, 36), (3, 42), (4, 36), (5, 36))
+QUICK_TRAINING = ("gear_a", "nut_a", "nut_b", "screw_a", "screw_c")
+
+
+@dataclass(frozen=True)
+class TierConfig:
+    """Sizes of every tier. Resolutions (width, height) in pixels; angles in degrees."""
+
+    seed: int = 0
+    training: tuple[str, ...] = TRAINING_CLASSES
+    probes: tuple[str, ...] = PROBE_CLASSES
+    resolution: tuple[int, int] = (1280, 720)          # workcell tiers (RLI12, BV2, SI10, Test)
+    tv1_resolution: tuple[int, int] = (1280, 720)
+    tv1_frames: int = 300
+    tv1_revolutions: float = 2.0
+    tv1_distance_m: float = 0.62
+    tv1_elevation_deg: float = 85.0
+    render_elevations_deg: tuple[float, ...] = (25.0, 45.0, 65.0)
+    render_azimuths: int = 120
+    render_size_px: int = 160
+    rli_images: int = 22
+    rli_parts_per_image: int = 3
+    bv_videos: int = 2
+    bv_frames_per_video: int = 65
+    si_per_probe: int = 10
+    si_distance_m: tuple[float, float] = (0.56, 0.80)
+    si_tilt_deg: tuple[float, float] = (0.0, 28.0)
+    test_composition: tuple[tuple[int, int], ...] = TEST_COMPOSITION
+    test_per_probe: int = 30
+    quick: bool = False
+    extra: dict = field(default_factory=dict)
+
+    @classmethod
+    def full(cls, seed: int = 0) -> "TierConfig":
+        return cls(seed=seed)
+
+    @classmethod
+    def quick_config(cls, seed: int = 0) -> "TierConfig":
+        """A few classes, few frames, low resolution: the whole chain in a couple of minutes."""
+        return cls(seed=seed, training=QUICK_TRAINING, resolution=(640, 360), tv1_resolution=(640, 360),
+                   tv1_frames=16, tv1_revolutions=1.0, render_elevations_deg=(30.0, 60.0), render_azimuths=8,
+                   render_size_px=96, rli_images=6, rli_parts_per_image=2, bv_videos=2, bv_frames_per_video=2,
+                   si_per_probe=4, test_composition=((1, 4), (3, 4)), test_per_probe=3, quick=True)
+
+    @property
+    def classes(self) -> tuple[str, ...]:
+        return tuple(self.training) + tuple(self.probes)
+
+    @property
+    def n_test_images(self) -> int:
+        return sum(n for _, n in self.test_composition)
+
+    @property
+    def n_test_instances(self) -> int:
+        return sum(k * n for k, n in self.test_composition)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        return json.loads(json.dumps(d))
+
+    def with_(self, **kw) -> "TierConfig":
+        return replace(self, **kw)
+
+
+def unit_key(params: dict) -> str:
+    """Digest of one generation unit's parameters (cache key)."""
+    blob = json.dumps({"v": GENERATOR_VERSION, **params}, sort_keys=True, default=str).encode()
+    return hashlib.sha256(blob).hexdigest()[:16]
+
+
+def unit_rng(seed: int, tier: str, *index: int) -> np.random.Generator:
+    """The random stream of one unit: SeedSequence([seed, tier stream, *index])."""
+    return np.random.default_rng(np.random.SeedSequence([int(seed), TIER_STREAM[tier], *map(int, index)]))
+
+
+def test_class_list(cfg: TierConfig, rng: np.random.Generator) -> list[list[str]]:
+    """Per Test image, its classes: probes exactly `test_per_probe` times each, the remaining
+    instances spread as evenly as possible over the training classes, shuffled by `rng`."""
+    total = cfg.n_test_instances
+    n_probe = cfg.test_per_probe * len(cfg.probes)
+    if n_probe > total:
+        raise ValueError(f"{n_probe} probe instances do not fit a test set of {total} instances")
+    n_train = total - n_probe
+    base, rem = divmod(n_train, len(cfg.training))
+    labels = [c for c in cfg.probes for _ in range(cfg.test_per_probe)]
+    extra = set(rng.choice(len(cfg.training), rem, replace=False).tolist()) if rem else set()
+    for i, c in enumerate(cfg.training):
+        labels += [c] * (base + (1 if i in extra else 0))
+    labels = [labels[i] for i in rng.permutation(len(labels))]
+    counts = [k for k, n in cfg.test_composition for _ in range(n)]
+    counts = [counts[i] for i in rng.permutation(len(counts))]
+    out, pos = [], 0
+    for k in counts:
+        out.append(labels[pos:pos + k])
+        pos += k
+    return out
