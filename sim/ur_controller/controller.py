@@ -23,9 +23,9 @@ import time
 import numpy as np
 
 from motion import ArmModel
-from motion.transforms import pose_vector_from_T
 from sim.layout import HOME_Q
 from sim.ur_controller.dashboard import DashboardServer
+from sim.ur_controller.fastkin import TcpKinematics
 from sim.ur_controller.interpreter import ControlScript, ScriptFault, is_rtde_control_script, register_offsets
 from sim.ur_controller.motions import Hold, Motion, MotionFault, Stop
 from sim.ur_controller.net import require_loopback
@@ -47,6 +47,7 @@ PROGRAM_START_DELAY_S = 0.05                # a real controller compiles the scr
 LIFETIME_CHECK_S = 0.25
 MAX_CATCH_UP_S = 0.05                       # behind by more than this: resynchronise the clock
 HISTORY_CYCLES = 1000
+SERVO_QUEUE_MAX = 2000                      # servoJ setpoints buffered (4 s at 500 Hz)
 GRAVITY = np.array([0.0, 0.0, 9.81])
 
 
@@ -70,6 +71,7 @@ class Controller:
         self.world = build_world(WorldSpec(arm=arm, resolution=(320, 180)))
         self.spec = self.world.arm_spec
         self.model = ArmModel(self.spec, T_flange_tcp=T_flange_tcp)
+        self._kin = TcpKinematics(self.model)
         self.qd_max = self.spec.qd_max.copy()
         q0 = np.array(HOME_Q if q_initial is None else q_initial, dtype=float)
         if q0.shape != (6,) or not self.spec.within_limits(q0):
@@ -103,6 +105,7 @@ class Controller:
         self.payload_cog = [0.0, 0.0, 0.0]
         self.target_waypoint = np.zeros(6)
         self._watchdog: tuple[float, str] | None = None
+        self._servo_queue: collections.deque = collections.deque(maxlen=SERVO_QUEUE_MAX)
         self._last_kick: dict[str, float] = {}
 
         self.q_ref = q0.copy()
@@ -172,6 +175,10 @@ class Controller:
                     self.input_bits = (self.input_bits & ~0xFFFFFFFF) | int(v)
                 elif name == "input_bit_registers32_to_63":
                     self.input_bits = (self.input_bits & ~(0xFFFFFFFF << 32)) | (int(v) << 32)
+            if self.script is not None:
+                setpoint = self.script.servo_package(values)
+                if setpoint is not None:
+                    self._servo_queue.append(setpoint)
             if values.get("speed_slider_mask", 0) & 1 and "speed_slider_fraction" in values:
                 self.speed_fraction = float(np.clip(values["speed_slider_fraction"], 0.0, 1.0))
                 self.speed_slider_mask = 1
@@ -306,8 +313,15 @@ class Controller:
             return
         self.motion = motion
 
+    def take_servo_setpoints(self) -> list[tuple]:
+        """The servoJ setpoints received since the last call, oldest first."""
+        out = list(self._servo_queue)
+        self._servo_queue.clear()
+        return out
+
     def set_tcp(self, T_flange_tcp: np.ndarray) -> None:
         self.model.tcp = T_flange_tcp
+        self._kin.set_tcp(T_flange_tcp)
 
     def set_watchdog(self, min_frequency_hz: float, int_offset: int) -> None:
         reg = f"input_int_register_{int_offset}"
@@ -345,6 +359,7 @@ class Controller:
         self.script = None
         self.runtime_state = int(RuntimeState.STOPPED)
         self._watchdog = None
+        self._servo_queue.clear()
         if brake:
             self._brake(PROGRAM_STOP_DECEL)
 
@@ -362,6 +377,7 @@ class Controller:
         if self._pending_program is not None and now >= self._pending_program[0]:
             _, fo, io = self._pending_program
             self._pending_program = None
+            self._servo_queue.clear()
             self.script = ControlScript(self, fo, io)
             self.runtime_state = int(RuntimeState.PLAYING)
         if self.script is not None and self._watchdog is not None:
@@ -371,7 +387,7 @@ class Controller:
         if self.script is not None and self.runtime_state == RuntimeState.PLAYING:
             try:
                 self.script.tick()
-                if not self.script.running:
+                if self.script is not None and not self.script.running:
                     self._end_program("the program ended (stop script)")
             except ScriptFault as err:
                 self.fault_text = str(err)
@@ -420,11 +436,8 @@ class Controller:
     def _publish_state(self, exec_s: float) -> None:
         q = self.world.arm_q()
         qd = self.world.arm_qd()
-        T_tcp = self.model.fk_tcp(q)
-        J = self.model.jacobian(q, "tcp")
-        T_target = self.model.fk_tcp(self.q_ref)
-        J_target = self.model.jacobian(self.q_ref, "tcp")
-        elbow = self._elbow(q)
+        target_pose, target_speed, _, _ = self._kin.state(self.q_ref, self.qd_ref)
+        tcp_pose, tcp_speed, R_tcp, elbow = self._kin.state(q, qd)
         torque = self.joint_torques()
         mode = RobotMode(self.robot_mode)
         status = ROBOT_STATUS_POWER_ON if mode in (RobotMode.POWER_ON, RobotMode.IDLE, RobotMode.RUNNING,
@@ -438,10 +451,8 @@ class Controller:
             target_q=tuple(self.q_ref.tolist()), target_qd=tuple(self.qd_ref.tolist()),
             target_qdd=tuple(self.qdd_ref.tolist()), torque=tuple(torque.tolist()),
             target_torque=tuple(torque.tolist()),
-            tcp_pose=tuple(pose_vector_from_T(T_tcp).tolist()), tcp_speed=tuple((J @ qd).tolist()),
-            target_tcp_pose=tuple(pose_vector_from_T(T_target).tolist()),
-            target_tcp_speed=tuple((J_target @ self.qd_ref).tolist()),
-            tool_accelerometer=tuple((T_tcp[:3, :3].T @ GRAVITY).tolist()),
+            tcp_pose=tcp_pose, tcp_speed=tcp_speed, target_tcp_pose=target_pose, target_tcp_speed=target_speed,
+            tool_accelerometer=tuple((R_tcp.T @ GRAVITY).tolist()),
             elbow_position=tuple(elbow.tolist()), elbow_velocity=tuple(((elbow - self._prev_elbow) / DT).tolist()),
             robot_mode=self.robot_mode, joint_mode=(JOINT_MODE_FOR_ROBOT_MODE.get(mode, 236),) * 6,
             safety_mode=self.safety_mode, safety_status_bits=safety_status_bits(SafetyMode(self.safety_mode)),
@@ -454,12 +465,6 @@ class Controller:
             out_double=list(self.output_double), in_int=list(self.input_int),
             in_double=list(self.input_double), out_bits=self.output_bits, in_bits=self.input_bits)
         self._prev_elbow = elbow
-
-    def _elbow(self, q: np.ndarray) -> np.ndarray:
-        T = np.eye(4)
-        for i in range(3):
-            T = T @ self.spec.dh_transform(i, q[i])
-        return T[:3, 3]
 
     # ------------------------------------------------------------------ lifetime
     def _parent_alive(self) -> bool:
@@ -530,6 +535,19 @@ class Controller:
                     self.overruns += 1
                     t_next = time.monotonic()
         finally:
+            self._announce_program_end()
             self.stop_servers()
             self.world.close()
         return self.shutdown_reason
+
+    def _announce_program_end(self, cycles: int = 10) -> None:
+        """On an orderly shutdown, publish a few cycles with the program stopped, so a client
+        blocked in a synchronous command returns (False) instead of waiting for its timeout."""
+        with self.lock:
+            if self.script is not None:
+                self._end_program(f"controller shutting down: {self.shutdown_reason}")
+        for _ in range(cycles):
+            with self.lock:
+                self._tick()
+            self.rtde.publish(self.snapshot, time.monotonic())
+            time.sleep(DT)

@@ -63,6 +63,9 @@ class ControlScript:
         self.async_wr_count = 0
         self.async_op_id = 0
         self.running = True
+        # a streamed setpoint left in the registers from before this program started (e.g. the
+        # one that caused a protective stop) is stale: it is not replayed until a new one arrives
+        self._stale_servo = self._in_vec(0) if self._in_int(0) == 11 else None
         self._write_async(-1)          # reset_async_progress()
         self._out_int(0, READY)        # signal_ready()
 
@@ -150,11 +153,20 @@ class ControlScript:
             motion = c.motion if isinstance(c.motion, Speed) else Speed(c.q_ref, c.qd_ref, c.qd_max)
             c.set_streaming(motion, lambda m: m.set_target(qd, self._in_double(6), self._in_double(7)))
         elif cmd == 11:
-            q = self._in_vec(0)
-            c.check_joint_target(q, "servoJ", protective=True)
+            # every servoJ package the RTDE server received since the last cycle, in order (the
+            # registers only hold the latest one); the registers themselves when none was queued
             motion = c.motion if isinstance(c.motion, Servo) else Servo(c.q_ref, c.qd_max)
-            c.set_streaming(motion, lambda m: m.set_target(q, self._in_double(8), self._in_double(9),
-                                                           self._in_double(10)))
+            setpoints = c.take_servo_setpoints()
+            if self._stale_servo is not None:
+                if not setpoints and np.array_equal(self._in_vec(0), self._stale_servo):
+                    return True
+                self._stale_servo = None
+            if not setpoints and (motion is not c.motion
+                                  or not np.array_equal(self._in_vec(0), motion.last_setpoint)):
+                setpoints = [self._servo_args()]
+            for q, *_ in setpoints:
+                c.check_joint_target(q, "servoJ", protective=True)
+            c.set_streaming(motion, lambda m: [m.set_target(*sp) for sp in setpoints])
         elif cmd in (15, 16):                    # speedStop / servoStop
             c.start_move(Stop(c.q_ref, c.qd_ref, self._in_double(0)))
         elif cmd in (33, 34):                    # stopL / stopJ
@@ -217,6 +229,20 @@ class ControlScript:
             raise ScriptFault(f"command {cmd} is not implemented by the simulated controller "
                               "(sim/ur_controller/interpreter.py)")
         return True
+
+    def _servo_args(self) -> tuple:
+        return (self._in_vec(0), self._in_double(8), self._in_double(9), self._in_double(10))
+
+    def servo_package(self, values: dict) -> tuple | None:
+        """The servoJ setpoint carried by one RTDE input package (name -> value), if it is one."""
+        key = f"input_int_register_{self.io}"
+        if values.get(key) != 11:
+            return None
+        try:
+            d = [float(values[f"input_double_register_{k + self.fo}"]) for k in range(11)]
+        except KeyError:
+            return None
+        return (np.array(d[:6]), d[8], d[9], d[10])
 
     def _begin(self, motion, asynchronous: bool) -> None:
         if asynchronous:

@@ -6,6 +6,7 @@ raise `MotionFault` when a command cannot be executed within the arm's limits.
 """
 from __future__ import annotations
 
+import collections
 import math
 
 import numpy as np
@@ -159,46 +160,54 @@ class LinearMove(Motion):
 
 
 class Servo(Motion):
-    """servoJ: each setpoint is reached by linear interpolation over its `time` argument; the
-    interpolated target is then smoothed by a first-order filter whose time constant is our
-    approximation of UR's lookahead/gain semantics, tau = lookahead_time * 100 / gain (s): a longer
-    lookahead smooths (and lags) more, a higher gain follows more stiffly. A setpoint that would
-    need more than its joint speed limit to reach in `time` raises a protective MotionFault."""
+    """servoJ: each setpoint is reached by linear interpolation over its `time` argument, in the
+    order the client sent them (the controller queues every setpoint its RTDE server received, so a
+    stall of the simulation host delays the arm but never skips part of the path). The interpolated
+    target is smoothed by a first-order filter whose time constant is our approximation of UR's
+    lookahead/gain semantics, tau = lookahead_time * 100 / gain (s): a longer lookahead smooths (and
+    lags) more, a higher gain follows more stiffly. A setpoint that needs more than 1.5x a joint's
+    speed limit to be reached from the previous one in `time` raises a protective MotionFault; the
+    reference itself never exceeds the speed limits."""
 
     blocking = False
 
     def __init__(self, q0: np.ndarray, qd_max: np.ndarray) -> None:
         self.q_interp = np.array(q0, dtype=float)
         self.q_filt = np.array(q0, dtype=float)
-        self.target = np.array(q0, dtype=float)
+        self.last_setpoint = np.array(q0, dtype=float)
+        self.pending: collections.deque = collections.deque()
         self.remaining = 0.0
         self.tau = 0.0
         self.qd_max = qd_max
 
     def set_target(self, q: np.ndarray, time_s: float, lookahead_s: float, gain: float) -> None:
+        """Queue a setpoint q (6,) rad to be reached time_s after the previous one."""
         q = np.asarray(q, dtype=float)
         horizon = max(time_s, 0.002)
-        need = np.abs(q - self.q_interp) / horizon
+        need = np.abs(q - self.last_setpoint) / horizon
         over = need > self.qd_max * 1.5
         if over.any():
             j = int(np.argmax(need / self.qd_max))
             raise MotionFault(f"servoJ: setpoint needs {need[j]:.2f} rad/s on joint {j + 1} (limit "
                               f"{self.qd_max[j]:.2f}) to be reached in {horizon * 1e3:.1f} ms", protective=True)
-        self.target = q
-        self.remaining = horizon
+        self.last_setpoint = q
+        self.pending.append((q, horizon))
         self.tau = max(lookahead_s, 0.0) * 100.0 / max(gain, 1.0)
 
     def step(self, dt, q_ref, qd_ref):
-        if self.remaining > 0.0:
-            frac = min(1.0, dt / self.remaining)
-            self.q_interp = self.q_interp + frac * (self.target - self.q_interp)
-            self.remaining = max(0.0, self.remaining - dt)
-        else:
-            self.q_interp = self.target.copy()
+        budget = dt
+        while budget > 1e-12:
+            if self.remaining <= 0.0:
+                if not self.pending:
+                    break
+                self.target, self.remaining = self.pending.popleft()
+            use = min(budget, self.remaining)
+            self.q_interp = self.q_interp + (use / self.remaining) * (self.target - self.q_interp)
+            self.remaining -= use
+            budget -= use
         alpha = 1.0 if self.tau <= 0.0 else 1.0 - math.exp(-dt / self.tau)
-        step = alpha * (self.q_interp - self.q_filt)
         cap = self.qd_max * dt
-        self.q_filt = self.q_filt + np.clip(step, -cap, cap)
+        self.q_filt = self.q_filt + np.clip(alpha * (self.q_interp - self.q_filt), -cap, cap)
         return self.q_filt.copy()
 
 
