@@ -7,11 +7,11 @@ from pathlib import Path
 import numpy as np
 
 
-def _plain(value):
+def to_plain(value):
     if isinstance(value, dict):
-        return {str(k): _plain(v) for k, v in value.items()}
+        return {str(k): to_plain(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
+        return [to_plain(v) for v in value]
     if isinstance(value, np.ndarray):
         return value.tolist()
     if isinstance(value, np.generic):
@@ -27,4 +27,4 @@ def write_report(path: str | Path | None, summary: dict) -> None:
         return
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    p.write_text(json.dumps(_plain(summary), indent=2) + "\n")
+    p.write_text(json.dumps(to_plain(summary), indent=2) + "\n")

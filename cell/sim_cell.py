@@ -1,0 +1,103 @@
+"""Wiring the cell to the MuJoCo stand-in: scene, simulated arm and camera, and the ground truth.
+
+The simulated robot carries its own factory calibration (sim/factory_calibration.py) and
+the camera its true mount (sim/d455.py); the cell only knows the nominal arm model and the
+`T_flange_cam` of its calibration file, exactly as on hardware. Ground truth is used for
+scoring (identified / wrong, pointing error) and to take pointed parts away, never to steer.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import numpy as np
+
+from cell.config import CellConfig
+from cell.cycle import CellDevices
+from motion.checks import CameraBody, CellGeometry, PlanChecker
+from motion.kinematics import ArmModel
+from motion.transforms import inv_T, make_T, transform_points
+from perception.frames import RGBDFrame
+from perception.recognizer import Recognizer
+from sim.d455 import HOUSING_CENTRE_IN_CAM, HOUSING_SIZE_M, DepthNoiseModel
+from sim.factory_calibration import default_true_arm
+from sim.scenes import Scene, generate_scene
+from sim.sim_arm import SimArm
+from sim.sim_camera import SimCamera
+from motion.arm_spec import load_arm_spec
+
+
+def camera_body(T_flange_cam: np.ndarray) -> CameraBody:
+    """The D455 housing as a box on the flange, placed through the calibrated camera mount."""
+    return CameraBody(T_flange_cambody=T_flange_cam @ make_T(p=HOUSING_CENTRE_IN_CAM), size=HOUSING_SIZE_M)
+
+
+def plan_checker(config: CellConfig, model: ArmModel, T_flange_cam: np.ndarray) -> PlanChecker:
+    """Pre-motion checks for this cell: workspace box, table plane, obstacles, camera body."""
+    from motion.checks import Box
+
+    obstacles = tuple(Box(make_T(p=o.centre), tuple(o.size), o.name) for o in config.obstacles)
+    geometry = CellGeometry(workspace_min=tuple(config.workspace_min_m), workspace_max=tuple(config.workspace_max_m),
+                            table_top_z=config.table_z_m, obstacles=obstacles, camera=camera_body(T_flange_cam))
+    return PlanChecker(model, geometry)
+
+
+@dataclass
+class GroundTruth:
+    """SimTruth over a Scene (see cell.cycle.SimTruth)."""
+
+    scene: Scene
+
+    def _T_base_world(self) -> np.ndarray:
+        return inv_T(self.scene.world.T_world_base())
+
+    def parts_total(self) -> int:
+        return len(self.scene.truths)
+
+    def identify(self, frame: RGBDFrame, mask: np.ndarray):
+        ids = frame.meta["instance_ids"][mask]
+        ids = ids[ids >= 0]
+        if ids.size == 0:
+            return None
+        k = int(np.bincount(ids).argmax())
+        if (ids == k).sum() < 0.5 * mask.sum():
+            return None                              # the mask is mostly not this part
+        sel = (frame.meta["instance_ids"] == k) & (frame.meta["depth_clean"] > 0)
+        v, u = np.nonzero(sel)
+        z = frame.meta["depth_clean"][v, u]
+        K = frame.intrinsics
+        pts_cam = np.column_stack([(u - K.cx) / K.fx * z, (v - K.cy) / K.fy * z, z])
+        centroid_world = transform_points(frame.meta["T_world_cam"], pts_cam).mean(axis=0)
+        centroid_base = transform_points(self._T_base_world(), centroid_world)[0]
+        return k, self.scene.truths[k].cls, centroid_base
+
+    def true_tcp(self) -> np.ndarray:
+        return self._T_base_world() @ self.scene.world.site_pose("tcp")
+
+    def take_away(self, instance: int) -> None:
+        self.scene.world.remove_part(instance)
+
+
+def build_sim_scene(classes: Sequence[str], seed: int, config: CellConfig,
+                    resolution: tuple[int, int] | None = None) -> Scene:
+    """A settled scene for a dry run: the robot with its factory calibration, at home."""
+    nominal = load_arm_spec(config.robot_model)
+    return generate_scene(classes, np.random.default_rng(seed), seed=seed,
+                          resolution=resolution or config.camera_resolution, home_q=config.home_q,
+                          with_visibility=False, arm=config.robot_model, true_arm=default_true_arm(nominal),
+                          T_flange_tcp=make_T(p=config.tcp_offset_m))
+
+
+def sim_devices(scene: Scene, config: CellConfig, recognizer: Recognizer, T_flange_cam: np.ndarray,
+                seed: int = 0, camera_noise: bool = True, camera_stall_after: int | None = None,
+                observer: Callable[[float], None] | None = None) -> tuple[CellDevices, SimArm, SimCamera]:
+    """The cell's devices on `scene`: SimArm (nominal model for planning), SimCamera, checks."""
+    model = ArmModel.from_name(config.robot_model, T_flange_tcp=make_T(p=config.tcp_offset_m))
+    arm = SimArm(scene.world, model, control_period_s=1.0 / config.control_frequency_hz,
+                 encoder_noise_rad=1e-5, rng=np.random.default_rng(seed + 7), observer=observer)
+    camera = SimCamera(scene.world, np.random.default_rng(seed + 11),
+                       noise=DepthNoiseModel() if camera_noise else None, stall_after=camera_stall_after)
+    devices = CellDevices(arm=arm, camera=camera, recognizer=recognizer, T_flange_cam=T_flange_cam, model=model,
+                          checker=plan_checker(config, model, T_flange_cam), confirm=lambda _msg: True,
+                          truth=GroundTruth(scene), simulated=True)
+    return devices, arm, camera

@@ -1,0 +1,65 @@
+"""The cell's states and the one transition table of the pick-and-point cycle.
+
+    INIT -> HOME -> CAPTURE -> CLASSIFY -> SELECT -> BACKPROJECT -> PLAN -> HOVER -> DROP
+         -> RETURN_HOME -> CAPTURE (next part) ... -> DONE
+    any state --fault--> FAULT --recovered--> HOME      any state --stop--> STOPPED
+
+Events: "ok" (the state's work succeeded), "retry" (try the same state again), "empty" (no part
+on the table), "none_sure" (parts seen but none the cell is sure of / may point at), "skip"
+(this target cannot be reached: try the next one), "finished" (the selection policy is
+satisfied), "fault", "recovered", "stop" (operator / Ctrl-C), "give_up" (too many faults).
+"""
+from __future__ import annotations
+
+import enum
+
+
+class State(enum.Enum):
+    INIT = "INIT"
+    HOME = "HOME"
+    CAPTURE = "CAPTURE"
+    CLASSIFY = "CLASSIFY"
+    SELECT = "SELECT"
+    BACKPROJECT = "BACKPROJECT"
+    PLAN = "PLAN"
+    HOVER = "HOVER"
+    DROP = "DROP"
+    RETURN_HOME = "RETURN_HOME"
+    DONE = "DONE"
+    FAULT = "FAULT"
+    STOPPED = "STOPPED"
+
+
+S = State
+_ALWAYS = {"fault": S.FAULT, "stop": S.STOPPED}
+
+TRANSITIONS: dict[State, dict[str, State]] = {
+    S.INIT: {"ok": S.HOME, **_ALWAYS},
+    S.HOME: {"ok": S.CAPTURE, **_ALWAYS},
+    S.CAPTURE: {"ok": S.CLASSIFY, "retry": S.CAPTURE, **_ALWAYS},
+    S.CLASSIFY: {"ok": S.SELECT, "empty": S.DONE, **_ALWAYS},
+    S.SELECT: {"ok": S.BACKPROJECT, "none_sure": S.DONE, **_ALWAYS},
+    S.BACKPROJECT: {"ok": S.PLAN, "skip": S.SELECT, **_ALWAYS},
+    S.PLAN: {"ok": S.HOVER, "skip": S.SELECT, **_ALWAYS},
+    S.HOVER: {"ok": S.DROP, **_ALWAYS},
+    S.DROP: {"ok": S.RETURN_HOME, **_ALWAYS},
+    S.RETURN_HOME: {"ok": S.CAPTURE, "finished": S.DONE, **_ALWAYS},
+    S.FAULT: {"recovered": S.HOME, "give_up": S.STOPPED, "stop": S.STOPPED},
+    S.DONE: {},
+    S.STOPPED: {},
+}
+
+TERMINAL = frozenset({S.DONE, S.STOPPED})
+
+
+class IllegalTransition(RuntimeError):
+    """A state produced an event its row of the table does not allow (a bug, not a cell fault)."""
+
+
+def next_state(state: State, event: str) -> State:
+    """The state that `event` leads to from `state` (see TRANSITIONS)."""
+    try:
+        return TRANSITIONS[state][event]
+    except KeyError as err:
+        allowed = ", ".join(TRANSITIONS[state]) or "none (terminal)"
+        raise IllegalTransition(f"event {event!r} is not allowed in state {state.value}; allowed: {allowed}") from err
