@@ -412,3 +412,14 @@ def _pid_alive(pid: int) -> bool:
             return f.read().rsplit(")", 1)[1].split()[0] != "Z"
     except OSError:
         return False
+
+
+def test_dashboard_fault_injection_is_a_protective_stop(controller):
+    with connected(controller) as (r, c):
+        assert dashboard("sim protective stop injected by the test")[1].startswith("Protective stop")
+        assert wait_for(r.isProtectiveStopped, 1.0)
+        assert "injected by the test" in dashboard("sim fault")[1]
+        assert not c.isProgramRunning()
+        time.sleep(PSTOP_HOLD_S)
+        recover(r, c)
+        assert c.moveJ(HOME_Q.tolist(), 1.0, 1.4)

@@ -2,6 +2,9 @@
 
 One command per line; every reply is one line ending with a bare newline, worded as PolyScope 5
 words it (ur_rtde parses several replies, e.g. `PolyscopeVersion`).
+
+Simulation-only extensions (a real controller answers "could not understand"), for fault
+injection in tests and dry runs: `sim protective stop [reason]`, `sim fault` (the last fault text).
 """
 from __future__ import annotations
 
@@ -112,6 +115,11 @@ class DashboardServer:
             return "Shutting down"
         if low == "quit":
             return "Disconnected"
+        if low.startswith("sim protective stop"):
+            c.protective_stop(cmd[len("sim protective stop"):].strip() or "injected from the dashboard")
+            return "Protective stop injected"
+        if low == "sim fault":
+            return c.fault_text or "none"
         if low.startswith("load "):
             return f"File not found: {cmd[5:]}"
         if low == "clear operational mode":

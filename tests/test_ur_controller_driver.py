@@ -1,0 +1,121 @@
+"""`motion.ur_rtde_arm.UrRtdeArm` (the real driver, unmodified) against the loopback controller,
+through the real ur-rtde client: connect, read q, stream a ruckig plan, moveJ home, protective
+stop mid-plan and recovery, controller killed mid-move, reconnect.
+
+Skipped while the driver module does not exist. Same rules as tests/test_ur_controller.py: one
+controller at a time on the fixed ports, faulthandler guards every test against hangs.
+"""
+from __future__ import annotations
+
+import faulthandler
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rtde_control")
+ur_rtde_arm = pytest.importorskip("motion.ur_rtde_arm")
+
+from motion import ArmModel  # noqa: E402
+from motion.arm import ArmDisconnected, ArmState, ProtectiveStop  # noqa: E402
+from motion.trajectory import TrajectoryPlanner  # noqa: E402
+from sim.layout import HOME_Q  # noqa: E402
+from sim.ur_controller import launch  # noqa: E402
+
+HOST = "127.0.0.1"
+PSTOP_HOLD_S = 0.5
+MODEL = ArmModel.from_name("ur5e")
+
+
+@pytest.fixture(autouse=True)
+def hang_guard():
+    faulthandler.dump_traceback_later(55.0, exit=True)
+    yield
+    faulthandler.cancel_dump_traceback_later()
+
+
+@pytest.fixture(scope="module")
+def controller():
+    holder = {"proc": None}
+
+    def ensure():
+        if holder["proc"] is None or not holder["proc"].alive():
+            holder["proc"] = launch(HOST, idle_timeout_s=120.0,
+                                    extra_args=["--protective-stop-hold", str(PSTOP_HOLD_S)])
+        return holder["proc"]
+
+    yield ensure
+    if holder["proc"] is not None:
+        holder["proc"].stop()
+
+
+@pytest.fixture
+def arm(controller):
+    controller()
+    a = ur_rtde_arm.UrRtdeArm(host=HOST)
+    a.connect()
+    try:
+        yield a
+    finally:
+        a.close()
+
+
+def _dashboard(cmd: str) -> str:
+    with socket.create_connection((HOST, 29999), timeout=5.0) as s:
+        f = s.makefile("rw", newline="\n")
+        f.readline()
+        f.write(cmd + "\n")
+        f.flush()
+        return f.readline().strip()
+
+
+def test_driver_connects_and_reads_q(arm):
+    assert arm.status().state is ArmState.OK
+    assert np.abs(arm.q() - HOME_Q).max() < 2e-3
+    assert np.allclose(arm.flange_pose(), MODEL.fk(arm.q()), atol=1e-4)
+
+
+def test_driver_streams_a_ruckig_plan_and_homes(arm):
+    planner = TrajectoryPlanner(MODEL)
+    goal = HOME_Q + np.array([0.3, -0.2, 0.25, 0.2, -0.3, 0.4])
+    plan = planner.joint(arm.q(), goal, speed_fraction=0.5)
+    report = arm.execute(plan)
+    print(f"\nUrRtdeArm.execute: {report}")
+    assert np.abs(arm.q() - goal).max() < 1e-3
+    assert report.final_error_rad < 1e-3
+    assert report.max_tracking_error_rad < 0.05
+    arm.move_to(HOME_Q, speed_fraction=0.2)
+    assert np.abs(arm.q() - HOME_Q).max() < 1e-3
+
+
+def test_driver_protective_stop_mid_plan_and_recovery(arm):
+    plan = TrajectoryPlanner(MODEL).joint(arm.q(), HOME_Q + np.array([0.8, 0, 0, 0, 0, 0]), 0.3)
+    threading.Timer(0.5, lambda: _dashboard("sim protective stop test injection")).start()
+    with pytest.raises(ProtectiveStop):
+        arm.execute(plan)
+    assert arm.status().state is ArmState.PROTECTIVE_STOP
+    q_stop = arm.q()
+    time.sleep(0.3)
+    assert np.abs(arm.q() - q_stop).max() < 1e-3                 # nothing moves while stopped
+    time.sleep(PSTOP_HOLD_S)
+    arm.unlock_protective_stop()
+    assert arm.status().state is ArmState.OK
+    arm.move_to(HOME_Q, speed_fraction=0.2)
+    assert np.abs(arm.q() - HOME_Q).max() < 1e-3
+
+
+def test_driver_reports_a_killed_controller_and_reconnects(controller, arm):
+    proc = controller()
+    plan = TrajectoryPlanner(MODEL).joint(arm.q(), HOME_Q + np.array([0.6, 0, 0, 0, 0, 0]), 0.3)
+    threading.Timer(0.5, proc.kill).start()
+    t = time.monotonic()
+    with pytest.raises(ArmDisconnected):
+        arm.execute(plan)
+    print(f"\nUrRtdeArm reported the disconnection {time.monotonic() - t - 0.5:.3f} s after the kill")
+    assert arm.status().state is ArmState.DISCONNECTED
+    controller()
+    arm.connect()
+    assert arm.status().state is ArmState.OK
+    assert np.abs(arm.q() - HOME_Q).max() < 2e-3
