@@ -23,7 +23,7 @@ rtde_receive = pytest.importorskip("rtde_receive")
 rtde_io = pytest.importorskip("rtde_io")
 
 from motion import ArmModel  # noqa: E402
-from motion.transforms import T_from_pose_vector, make_T, pose_vector_from_T  # noqa: E402
+from motion.transforms import T_from_pose_vector  # noqa: E402
 from sim.layout import HOME_Q  # noqa: E402
 from sim.ur_controller import launch, require_loopback, NotLoopback  # noqa: E402
 
@@ -42,6 +42,8 @@ class ControllerHandle:
 
     def ensure(self):
         if self.proc is None or not self.proc.alive():
+            if self.proc is not None:
+                self.proc.stop()                     # reap a killed one and drop its log
             self.proc = launch(HOST, idle_timeout_s=120.0,
                                extra_args=["--protective-stop-hold", str(PSTOP_HOLD_S)])
         return self.proc
@@ -399,11 +401,12 @@ def test_controller_exits_when_idle_and_when_its_parent_dies(controller):
         idle.stop()
     # a parent that launches the controller and dies without stopping it
     code = ("import sys, os; sys.path.insert(0, %r); from sim.ur_controller import launch; "
-            "p = launch(idle_timeout_s=600); print(p.pid, flush=True); os._exit(0)"
+            "p = launch(idle_timeout_s=600); print(p.pid, p.log_path, flush=True); os._exit(0)"
             % os.getcwd())
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
-    pid = int(out.stdout.split()[-1])
-    assert wait_for(lambda: not _pid_alive(pid), 10.0), "the orphaned controller is still running"
+    pid, log_path = out.stdout.split()[-2:]
+    assert wait_for(lambda: not _pid_alive(int(pid)), 10.0), "the orphaned controller is still running"
+    os.unlink(log_path)
 
 
 def _pid_alive(pid: int) -> bool:

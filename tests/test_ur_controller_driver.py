@@ -42,6 +42,8 @@ def controller():
 
     def ensure():
         if holder["proc"] is None or not holder["proc"].alive():
+            if holder["proc"] is not None:
+                holder["proc"].stop()
             holder["proc"] = launch(HOST, idle_timeout_s=120.0,
                                     extra_args=["--protective-stop-hold", str(PSTOP_HOLD_S)])
         return holder["proc"]

@@ -54,9 +54,11 @@ class ControllerProcess:
             if not self.alive():
                 break
         self.kill()
+        log = self.log_text()[-4000:]
+        self.stop()
         raise ControllerStartError(
             f"the simulated UR controller did not become ready within {timeout_s:g} s "
-            f"(exit code {self.proc.poll()}); its log:\n{self.log_text()[-4000:]}")
+            f"(exit code {self.proc.poll()}); its log:\n{log}")
 
     def kill(self) -> None:
         """SIGKILL (a controller crash / pulled cable, as tests need) and reap."""
@@ -77,6 +79,10 @@ class ControllerProcess:
                 self.kill()
         if self.proc.stdout is not None:
             self.proc.stdout.close()
+        try:
+            os.unlink(self.log_path)
+        except OSError:
+            pass
         return self.proc.poll()
 
     def __enter__(self) -> "ControllerProcess":
