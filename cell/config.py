@@ -59,6 +59,7 @@ class CellConfig:
     requested_class: str = ""
     min_margin: float = 0.02
     min_posterior: float = 0.5
+    max_size_z: float = 4.0
     capture_retries: int = 3
     state_timeout_s: float = 30.0
     source: str = "<defaults>"
@@ -104,6 +105,7 @@ selection_policy = "most_confident"   # most_confident | requested_class | sweep
 requested_class = ""           # with requested_class, e.g. "nut_b"
 min_margin = 0.02              # refuse to point when the fused score margin is below this
 min_posterior = 0.5            # ... or when the top class's softmax posterior is below this
+max_size_z = 4.0               # ... or when the measured size is this many sigma off the class profile
 
 [cycle]
 capture_retries = 3            # captures tried before a camera fault
@@ -237,6 +239,7 @@ def parse_config(text: str, path: str = "<string>") -> CellConfig:
         selection_policy=policy, requested_class=requested,
         min_margin=r.number("recognition", "min_margin", d.min_margin, 0.0, 1.0),
         min_posterior=r.number("recognition", "min_posterior", d.min_posterior, 0.0, 1.0),
+        max_size_z=r.number("recognition", "max_size_z", d.max_size_z, 0.5, 100.0),
         capture_retries=int(r.number("cycle", "capture_retries", d.capture_retries, 1, 20)),
         state_timeout_s=r.number("cycle", "state_timeout_s", d.state_timeout_s, 1.0, 3600.0),
         source=path,

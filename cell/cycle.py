@@ -89,7 +89,7 @@ class _Cycle:
     truth: tuple | None = None
     pointing_error_mm: float | None = None
     outcome: str = "in progress"
-    t_start: float = field(default_factory=time.perf_counter)
+    ended: bool = False           # set by a handler; the loop then writes the cycle's record
 
 
 class CellRunner:
@@ -143,8 +143,11 @@ class CellRunner:
         except (ArmError, CameraTimeout, CellFault, PerceptionError) as err:
             self._last_fault = f"{state.value}: {type(err).__name__}: {err}"
             event = "fault"
-        self._cycle.states.append({"state": state.value, "event": event, "t_wall_s": time.perf_counter() - t0,
-                                   "t_sim_s": self._sim_time() - sim0, "at": time.time()})
+        cycle = self._cycle
+        cycle.states.append({"state": state.value, "event": event, "t_wall_s": time.perf_counter() - t0,
+                             "t_sim_s": self._sim_time() - sim0, "at": time.time()})
+        if cycle.ended:
+            self._finish_cycle()
         return event
 
     def _sim_time(self) -> float:
@@ -181,7 +184,10 @@ class CellRunner:
     def _classify(self) -> str:
         c = self._cycle
         recognitions = self.dev.recognizer.recognize(c.frame)
-        c.judgements = judge(recognitions, self.cfg.min_margin, self.cfg.min_posterior)
+        r = self.dev.recognizer
+        profiles = dict(zip(r.class_names, r.profiles))
+        c.judgements = judge(recognitions, self.cfg.min_margin, self.cfg.min_posterior, profiles,
+                             self.cfg.max_size_z)
         c.timing = dict(self.dev.recognizer.last_timing)
         if not recognitions:
             c.outcome = "empty"
@@ -258,8 +264,8 @@ class CellRunner:
             c.outcome = "identified" if c.truth[1] == c.target.recognition.fine_class else "wrong"
             self._pointed.add(c.truth[0])
             self.dev.truth.take_away(c.truth[0])
-        self._finish_cycle()
-        if self.cfg.selection_policy == "requested_class" or self._cycle.index >= self.max_cycles:
+        c.ended = True
+        if self.cfg.selection_policy == "requested_class" or c.index + 1 >= self.max_cycles:
             return "finished"
         return "ok"
 
@@ -269,8 +275,8 @@ class CellRunner:
         self.log(f"FAULT: {why}")
         self.faults.append({"cycle": c.index, "why": why, "at": time.time()})
         c.outcome = "fault"
+        c.ended = True
         self._safe_stop()
-        self._finish_cycle()
         if len(self.faults) > MAX_FAULTS_PER_RUN:
             self.log(f"{len(self.faults)} faults in this run: giving up")
             return "give_up"
@@ -312,7 +318,7 @@ class CellRunner:
             if self._cycle.outcome == "in progress":
                 self._cycle.outcome = "stopped"
                 self._finish_cycle()
-        elif self._cycle.outcome not in ("in progress",) and not self._cycle_recorded():
+        elif self._cycle.outcome != "in progress":     # DONE with an empty / not-sure capture
             self._finish_cycle()
         for close in (self.dev.camera.stop, self.dev.arm.close):
             try:
@@ -320,9 +326,6 @@ class CellRunner:
             except Exception as err:   # noqa: BLE001 - shutdown must reach every device
                 self.log(f"shutdown: {close.__qualname__} failed: {err}")
         self.rec.close()
-
-    def _cycle_recorded(self) -> bool:
-        return bool(self.rec.cycles) and self.rec.cycles[-1]["cycle"] == self._cycle.index
 
     def _describe(self, j: Judgement) -> dict:
         return {"index": j.index, "class": j.recognition.fine_class, "why": j.why_not,

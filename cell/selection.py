@@ -1,9 +1,12 @@
 """Which recognised part the arm points at, and when it must refuse ("not sure").
 
 A recognition is *sure* when its fused score margin (top1 - top2) is at least `min_margin`,
-its class posterior softmax(scores / tau) is at least `min_posterior`, and, if size evidence
-was part of the decision (fusion fired), its metric measurement is reliable. Anything else is
-recorded as "not sure" and never pointed at.
+its class posterior softmax(scores / tau) is at least `min_posterior`, if size evidence was
+part of the decision (fusion fired) its metric measurement is reliable, and a reliable
+measurement lies within `max_size_z` standard deviations of the chosen class's size profile
+on both extents (a part of a class that is not in the inventory usually fails this: it looks
+like an enrolled class but has the wrong size). Anything else is recorded as "not sure" and
+never pointed at.
 """
 from __future__ import annotations
 
@@ -13,6 +16,7 @@ from typing import Sequence
 import numpy as np
 
 from perception.recognizer import Recognition
+from perception.size_profile import SizeProfile
 
 POSTERIOR_TAU = 0.1   # the soft nearest-neighbour temperature the head is trained with (perception/head.py)
 
@@ -42,11 +46,22 @@ def posterior(rec: Recognition, tau: float = POSTERIOR_TAU) -> float:
     return float(p[names.index(rec.fine_class)])
 
 
-def judge(recognitions: Sequence[Recognition], min_margin: float, min_posterior: float) -> list[Judgement]:
+def size_z(rec: Recognition, profile: SizeProfile | None) -> float | None:
+    """Largest |z| of the measured (major, minor) log-extents under the chosen class's profile."""
+    if profile is None or rec.extents_m is None:
+        return None
+    major, minor = rec.extents_m
+    return float(max(abs(np.log(major) - profile.mu_a) / profile.sigma_a,
+                     abs(np.log(minor) - profile.mu_b) / profile.sigma_b))
+
+
+def judge(recognitions: Sequence[Recognition], min_margin: float, min_posterior: float,
+          profiles: dict[str, SizeProfile | None] | None = None, max_size_z: float = 4.0) -> list[Judgement]:
     """Judge every recognition against the floors (see module docstring)."""
     out = []
     for i, rec in enumerate(recognitions):
         margin, post = fused_margin(rec), posterior(rec)
+        z = size_z(rec, (profiles or {}).get(rec.fine_class))
         why = ""
         if margin < min_margin:
             why = f"ambiguous: score margin {margin:.3f} < {min_margin:.3f}"
@@ -54,6 +69,8 @@ def judge(recognitions: Sequence[Recognition], min_margin: float, min_posterior:
             why = f"ambiguous: posterior {post:.2f} < {min_posterior:.2f}"
         elif rec.fused and rec.unreliable_reason:
             why = f"size evidence needed but unreliable: {rec.unreliable_reason}"
+        elif z is not None and z > max_size_z:
+            why = f"unknown part? its size is {z:.1f} sigma from {rec.fine_class}'s profile"
         out.append(Judgement(i, rec, margin, post, sure=not why, why_not=why))
     return out
 

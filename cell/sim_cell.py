@@ -14,7 +14,8 @@ import numpy as np
 
 from cell.config import CellConfig
 from cell.cycle import CellDevices
-from motion.checks import CameraBody, CellGeometry, PlanChecker
+from motion.arm_spec import load_arm_spec
+from motion.checks import Box, CameraBody, CellGeometry, PlanChecker
 from motion.kinematics import ArmModel
 from motion.transforms import inv_T, make_T, transform_points
 from perception.frames import RGBDFrame
@@ -24,7 +25,7 @@ from sim.factory_calibration import default_true_arm
 from sim.scenes import Scene, generate_scene
 from sim.sim_arm import SimArm
 from sim.sim_camera import SimCamera
-from motion.arm_spec import load_arm_spec
+from sim.world import WorldSpec, build_world
 
 
 def camera_body(T_flange_cam: np.ndarray) -> CameraBody:
@@ -34,8 +35,6 @@ def camera_body(T_flange_cam: np.ndarray) -> CameraBody:
 
 def plan_checker(config: CellConfig, model: ArmModel, T_flange_cam: np.ndarray) -> PlanChecker:
     """Pre-motion checks for this cell: workspace box, table plane, obstacles, camera body."""
-    from motion.checks import Box
-
     obstacles = tuple(Box(make_T(p=o.centre), tuple(o.size), o.name) for o in config.obstacles)
     geometry = CellGeometry(workspace_min=tuple(config.workspace_min_m), workspace_max=tuple(config.workspace_max_m),
                             table_top_z=config.table_z_m, obstacles=obstacles, camera=camera_body(T_flange_cam))
@@ -80,12 +79,17 @@ class GroundTruth:
 
 def build_sim_scene(classes: Sequence[str], seed: int, config: CellConfig,
                     resolution: tuple[int, int] | None = None) -> Scene:
-    """A settled scene for a dry run: the robot with its factory calibration, at home."""
+    """A settled scene for a dry run: the robot with its factory calibration, at home.
+    No classes gives the empty table."""
     nominal = load_arm_spec(config.robot_model)
-    return generate_scene(classes, np.random.default_rng(seed), seed=seed,
-                          resolution=resolution or config.camera_resolution, home_q=config.home_q,
-                          with_visibility=False, arm=config.robot_model, true_arm=default_true_arm(nominal),
-                          T_flange_tcp=make_T(p=config.tcp_offset_m))
+    world_kwargs = dict(resolution=resolution or config.camera_resolution, arm=config.robot_model,
+                        true_arm=default_true_arm(nominal), T_flange_tcp=make_T(p=config.tcp_offset_m))
+    if not classes:
+        world = build_world(WorldSpec(**world_kwargs))
+        world.set_arm_q(config.home_q)
+        return Scene(world=world, seed=seed)
+    return generate_scene(classes, np.random.default_rng(seed), seed=seed, home_q=config.home_q,
+                          with_visibility=False, **world_kwargs)
 
 
 def sim_devices(scene: Scene, config: CellConfig, recognizer: Recognizer, T_flange_cam: np.ndarray,

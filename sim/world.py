@@ -315,14 +315,18 @@ class SimWorld:
         self.data.qvel[dof:dof + 6] = 0.0
 
     def remove_part(self, k: int) -> None:
-        """Take part k off the table (as an operator would): park it far below the floor, frozen."""
-        self.set_part_pose(k, make_T(p=(10.0 + k, 10.0, -5.0)))
-        b = self.part_body_ids[k]
-        self.model.body_gravcomp[b] = 1.0
+        """Take part k off the table (as an operator would): it is parked 10 m away, weightless and
+        with its collisions off, so it neither shows in any camera nor touches anything."""
+        g = self.part_geom_ids[k]
+        self.model.geom_contype[g] = 0
+        self.model.geom_conaffinity[g] = 0
+        self.model.body_gravcomp[self.part_body_ids[k]] = 1.0
+        self.set_part_pose(k, make_T(p=(10.0 + k, 10.0, 2.0)))
         mujoco.mj_forward(self.model, self.data)
 
     def part_present(self, k: int) -> bool:
-        return bool(self.data.xpos[self.part_body_ids[k]][2] > -1.0)
+        """True while part k lies in the workcell (not taken away)."""
+        return bool(np.linalg.norm(self.data.xpos[self.part_body_ids[k]][:2]) < 5.0)
 
     # --- lights ------------------------------------------------------------------------------
     def set_lighting(self, lighting: Lighting) -> None:
