@@ -10,9 +10,13 @@ import argparse
 import importlib
 import sys
 
-# (module, one-line summary) in the order --help lists them
+# the sub-command modules, in the order --help lists them
 COMMANDS: tuple[str, ...] = (
     "cell.commands.scene",
+    "cell.commands.tiers",
+    "cell.commands.onboard",
+    "cell.commands.eval",
+    "cell.commands.sim_controller",
 )
 
 
