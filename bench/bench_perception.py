@@ -79,7 +79,7 @@ def _vit_b14(tmp: Path) -> Dinov2OnnxBackbone:
 
         def forward(self, x):
             t = self.patch(x).flatten(2).transpose(1, 2)
-            t = torch.cat([self.cls.expand(len(t), -1, -1), t], 1) + self.pos
+            t = torch.cat([self.cls.expand(t.shape[0], -1, -1), t], 1) + self.pos
             return self.norm(self.blocks(t))[:, 0]
 
     torch.manual_seed(0)

@@ -160,7 +160,12 @@ def export_onnx_encoder(model, out_path: str | Path, input_size: int, opset: int
     x = torch.randn(3, 3, input_size, input_size, generator=gen)
     with torch.no_grad():
         want = model(x).numpy()
-    got = ort.InferenceSession(str(out_path), providers=["CPUExecutionProvider"]).run(None, {"pixel_values": x.numpy()})[0]
+    try:
+        got = ort.InferenceSession(str(out_path), providers=["CPUExecutionProvider"]).run(
+            None, {"pixel_values": x.numpy()})[0]
+    except Exception as err:  # onnxruntime's Fail / InvalidArgument
+        raise BackboneError(f"exported {out_path} does not run on a batch of 3 ({err}); the model is not "
+                            "batch-dynamic (use tensor.shape[0], not len(tensor), in forward)") from err
     if got.shape != want.shape or not np.allclose(got, want, atol=atol, rtol=rtol):
         err = float(np.abs(got - want).max()) if got.shape == want.shape else float("nan")
         raise BackboneError(f"exported {out_path} disagrees with torch (shape {got.shape} vs {want.shape}, "
