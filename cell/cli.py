@@ -12,6 +12,7 @@ import sys
 
 # the sub-command modules, in the order --help lists them
 COMMANDS: tuple[str, ...] = (
+    "cell.commands.sim",
     "cell.commands.scene",
     "cell.commands.tiers",
     "cell.commands.onboard",

@@ -378,10 +378,24 @@ class CellRunner:
             "faults": self.faults,
             "final_state": self.state.value,
             "run_dir": str(self.rec.run_dir),
+            "_pointing_errors_mm": errors,
+            "_cycle_times_s": times,
+            "_state_times_s": state_times(pointed),
         }
 
     def table(self) -> str:
         return summary_table(self.rec.cycles)
+
+
+def state_times(cycles: list[dict]) -> dict[str, list[float]]:
+    """Per state: its time in each cycle (s): simulated motion time for moving states, wall time
+    for the computing ones."""
+    out: dict[str, list[float]] = {}
+    for c in cycles:
+        for s in c["states"]:
+            moving = s["state"] in ("HOME", "HOVER", "DROP", "RETURN_HOME")
+            out.setdefault(s["state"], []).append(s["t_sim_s"] if moving else s["t_wall_s"])
+    return out
 
 
 def count_limit_violations(plan: Plan, model: ArmModel) -> int:

@@ -2,7 +2,7 @@
 
     <run_dir>/cycles.jsonl       one JSON object per cycle (states with timestamps, recognitions,
                                  target, base-frame point, plan duration, tracking error, outcome)
-    <run_dir>/captures/cNNN.png  the capture of cycle NNN with boxes and labels (orange = not sure)
+    <run_dir>/captures/sK_cNNN.png  capture of scene K, cycle NNN with boxes, labels (orange = not sure)
     <run_dir>/summary.json       the run's summary (what `--report` also writes)
 """
 from __future__ import annotations
@@ -52,19 +52,21 @@ def annotate(rgb: np.ndarray, judgements: Sequence[Judgement], target_index: int
 class RunRecorder:
     """Appends cycle records and images to a run directory; every write is flushed at once."""
 
-    def __init__(self, run_dir: Path):
+    def __init__(self, run_dir: Path, scene: int = 0):
         self.run_dir = Path(run_dir)
+        self.scene = scene
         (self.run_dir / "captures").mkdir(parents=True, exist_ok=True)
         self._jsonl = open(self.run_dir / "cycles.jsonl", "a", buffering=1)
         self.cycles: list[dict] = []
 
     def capture_image(self, cycle: int, rgb: np.ndarray, judgements: Sequence[Judgement],
                       target_index: int | None) -> Path:
-        path = self.run_dir / "captures" / f"c{cycle:03d}.png"
+        path = self.run_dir / "captures" / f"s{self.scene}_c{cycle:03d}.png"
         cv2.imwrite(str(path), annotate(rgb, judgements, target_index))
         return path
 
     def write_cycle(self, record: dict) -> None:
+        record = {"scene": self.scene, **record}
         self.cycles.append(record)
         self._jsonl.write(json.dumps(to_plain(record)) + "\n")
         self._jsonl.flush()
@@ -81,10 +83,10 @@ class RunRecorder:
 
 def summary_table(cycles: Sequence[dict]) -> str:
     """One screen: a line per cycle (target, outcome, error, time)."""
-    lines = [f"{'cycle':>5}  {'target':<10} {'true':<10} {'outcome':<24} {'point err':>9}  {'cycle s':>7}"]
+    lines = [f"{'scene':>5} {'cycle':>5}  {'target':<10} {'true':<10} {'outcome':<24} {'point err':>9}  {'cycle s':>7}"]
     for c in cycles:
         err = c.get("pointing_error_mm")
-        lines.append(f"{c['cycle']:>5}  {str(c.get('target_class') or '-'):<10} {str(c.get('true_class') or '-'):<10} "
+        lines.append(f"{c.get('scene', 0):>5} {c['cycle']:>5}  {str(c.get('target_class') or '-'):<10} {str(c.get('true_class') or '-'):<10} "
                      f"{c['outcome']:<24} {'-' if err is None else f'{err:.2f} mm':>9}  "
                      f"{c.get('cycle_time_s', 0.0):>7.2f}")
     return "\n".join(lines)

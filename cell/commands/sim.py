@@ -1,0 +1,155 @@
+"""`caliper-cell sim`: a dry run of the cell in MuJoCo, cycling until the table is clear."""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "sim", help="dry-run the pick-and-point cycle in the MuJoCo cell (no hardware)",
+        description="Build a simulated scene (by seed, or the paper's three deployment scenes), then run the real "
+                    "cell state machine on the simulated UR5e and D455: capture, CALIPER classification, hand-eye "
+                    "back-projection with the calibration file, ruckig trajectories to the part and the drop pose, "
+                    "home. After each pointing the part is taken away, as an operator would. Writes a run "
+                    "directory with cycles.jsonl, annotated captures and summary.json.")
+    p.add_argument("--config", type=Path, default=None, help="cell TOML (default: the built-in defaults)")
+    scene = p.add_mutually_exclusive_group()
+    scene.add_argument("--paper-scenes", action="store_true",
+                       help="run the paper's three deployment scenes (7, 6, 5 parts: all 18 classes once)")
+    scene.add_argument("--parts", default=None, help="comma-separated classes for one scene")
+    p.add_argument("--seed", type=int, default=0, help="scene seed (default 0: paper scene 1 unless --parts)")
+    p.add_argument("--inventory", default=None, help="inventory directory (default: config / shipped)")
+    p.add_argument("--calibration", default=None, help="hand-eye calibration file (default: config / shipped)")
+    p.add_argument("--speed", type=float, default=None, help="speed fraction 0 < f <= 1 (default: config)")
+    p.add_argument("--policy", choices=("most_confident", "requested_class", "sweep"), default=None)
+    p.add_argument("--request", default=None, help="class to point at with --policy requested_class")
+    p.add_argument("--record", type=Path, default=None, help="write an MP4 from the scene camera with annotations")
+    p.add_argument("--runs-dir", type=Path, default=Path("runs"), help="where run directories go (default runs/)")
+    p.add_argument("--report", type=Path, default=None, help="write the JSON summary here too")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from cell.artifacts import ArtifactError, load_cell_calibration, load_recognizer
+    from cell.config import CellConfig, ConfigError, load_config
+    from cell.cycle import CellRunner
+    from cell.records import RunRecorder, new_run_dir, summary_table
+    from cell.report import write_report
+    from cell.sim_cell import build_sim_scene, sim_devices
+    from cell.video import SceneRecorder
+    from sim.d455 import d455_intrinsics
+    from sim.scenes import PAPER_SCENE_SEEDS, PAPER_SCENES
+    from sim.world import SceneError
+
+    try:
+        config = load_config(args.config) if args.config else CellConfig()
+        overrides = {}
+        if args.speed is not None:
+            overrides["speed_fraction"] = args.speed
+        if args.policy:
+            overrides["selection_policy"] = args.policy
+        if args.request:
+            overrides["requested_class"] = args.request
+        if args.inventory is not None:
+            overrides["inventory_dir"] = args.inventory
+        if args.calibration is not None:
+            overrides["calibration_file"] = args.calibration
+        config = replace(config, **overrides)
+        if not 0.0 < config.speed_fraction <= 1.0:
+            raise ConfigError(f"--speed must be in (0, 1], got {config.speed_fraction}")
+        if config.selection_policy == "requested_class" and not config.requested_class:
+            raise ConfigError("--policy requested_class needs --request CLASS")
+        recognizer = load_recognizer(config.inventory_dir)
+        calibration = load_cell_calibration(config.calibration_file, d455_intrinsics(*config.camera_resolution))
+    except (ConfigError, ArtifactError, ValueError) as err:
+        print(f"caliper-cell sim: {err}", file=sys.stderr)
+        return 2
+
+    if args.paper_scenes:
+        scenes = list(zip(PAPER_SCENES, PAPER_SCENE_SEEDS))
+    elif args.parts:
+        scenes = [(tuple(c.strip() for c in args.parts.split(",") if c.strip()), args.seed)]
+    else:
+        scenes = [(PAPER_SCENES[args.seed % 3], PAPER_SCENE_SEEDS[args.seed % 3] + args.seed // 3)]
+    run_dir = new_run_dir(args.runs_dir, "sim")
+    cycles: list[dict] = []
+    video = SceneRecorder(args.record) if args.record else None
+    summaries = []
+    try:
+        for k, (classes, seed) in enumerate(scenes):
+            print(f"scene {k + 1}/{len(scenes)} (seed {seed}): {', '.join(classes)}")
+            try:
+                scene = build_sim_scene(classes, seed, config)
+            except SceneError as err:
+                print(f"caliper-cell sim: {err}", file=sys.stderr)
+                return 2
+            devices, arm, _ = sim_devices(scene, config, recognizer, calibration.T_flange_cam, seed=seed)
+            runner = CellRunner(devices, config, RunRecorder(run_dir, scene=k))
+            if video is not None:
+                video.attach(scene.world, runner, arm)
+            summaries.append(runner.run())
+            cycles.extend(runner.rec.cycles)
+            if summaries[-1]["final_state"] == "STOPPED":
+                break
+    finally:
+        if video is not None:
+            video.close()
+    summary = merge_summaries(summaries, run_dir, calibration_file=str(calibration_path(config)))
+    write_report(run_dir / "summary.json", summary)
+    print(summary_table(cycles))
+    print_summary(summary)
+    write_report(args.report, summary)
+    return 0 if summary["final_state"] == "DONE" else 1
+
+
+def calibration_path(config) -> Path:
+    from cell.artifacts import SHIPPED_SIM_CALIBRATION
+
+    return Path(config.calibration_file) if config.calibration_file else SHIPPED_SIM_CALIBRATION
+
+
+def merge_summaries(summaries: list[dict], run_dir: Path, **extra) -> dict:
+    """One summary over several scenes (the paper's deployment test)."""
+    def total(key):
+        return sum(s[key] or 0 for s in summaries)
+
+    errors = [e for s in summaries for e in s.get("_pointing_errors_mm", [])]
+    times = [t for s in summaries for t in s.get("_cycle_times_s", [])]
+    return {
+        "scenes": len(summaries), "parts_total": total("parts_total"), "pointed": total("pointed"),
+        "identified": total("identified"), "wrong": total("wrong"), "not_sure": total("not_sure"),
+        "missed": total("parts_total") - total("identified") - total("wrong") - total("not_sure"),
+        "pointing_error_mm_max": max(errors) if errors else None,
+        "pointing_error_mm_median": float(np.median(errors)) if errors else None,
+        "limit_violations": total("limit_violations"),
+        "cycle_time_s_median": float(np.median(times)) if times else None,
+        "state_time_s_median": _median_state_times(summaries),
+        "faults": [f for s in summaries for f in s["faults"]],
+        "final_state": "DONE" if all(s["final_state"] == "DONE" for s in summaries) else "STOPPED",
+        "per_scene": [{k: v for k, v in s.items() if not k.startswith("_")} for s in summaries],
+        "run_dir": str(run_dir), **extra,
+    }
+
+
+def _median_state_times(summaries: list[dict]) -> dict:
+    merged: dict[str, list[float]] = {}
+    for s in summaries:
+        for state, values in s.get("_state_times_s", {}).items():
+            merged.setdefault(state, []).extend(values)
+    return {state: float(np.median(v)) for state, v in merged.items()}
+
+
+def print_summary(summary: dict) -> None:
+    err = summary["pointing_error_mm_median"]
+    print(f"identified {summary['identified']}/{summary['parts_total']}, wrong {summary['wrong']}, "
+          f"not sure {summary['not_sure']}; pointing error median "
+          f"{'-' if err is None else f'{err:.2f}'} mm, max "
+          f"{'-' if summary['pointing_error_mm_max'] is None else f'{summary['pointing_error_mm_max']:.2f}'} mm; "
+          f"limit violations {summary['limit_violations']}; faults {len(summary['faults'])}")
+    print(f"run directory: {summary['run_dir']}")
