@@ -11,7 +11,9 @@ def test_realsense_camera_implements_the_protocol():
     for name in ("start", "capture", "stop"):
         assert callable(getattr(RealSenseCamera, name))
     assert isinstance(RealSenseCamera.__dict__["intrinsics"], property)
-    assert set(Camera.__protocol_attrs__) <= set(dir(RealSenseCamera))
+    protocol_members = {n for n in vars(Camera) if not n.startswith("_")}
+    assert protocol_members == {"intrinsics", "start", "capture", "stop"}
+    assert protocol_members <= set(dir(RealSenseCamera))
 
 
 def test_realsense_without_device_says_what_is_missing():
