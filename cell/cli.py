@@ -13,6 +13,8 @@ import sys
 # the sub-command modules, in the order --help lists them
 COMMANDS: tuple[str, ...] = (
     "cell.commands.sim",
+    "cell.commands.run",
+    "cell.commands.config",
     "cell.commands.scene",
     "cell.commands.tiers",
     "cell.commands.onboard",

@@ -145,11 +145,13 @@ def _median_state_times(summaries: list[dict]) -> dict:
     return {state: float(np.median(v)) for state, v in merged.items()}
 
 
+def _mm(value: float | None) -> str:
+    return "-" if value is None else f"{value:.2f}"
+
+
 def print_summary(summary: dict) -> None:
-    err = summary["pointing_error_mm_median"]
     print(f"identified {summary['identified']}/{summary['parts_total']}, wrong {summary['wrong']}, "
-          f"not sure {summary['not_sure']}; pointing error median "
-          f"{'-' if err is None else f'{err:.2f}'} mm, max "
-          f"{'-' if summary['pointing_error_mm_max'] is None else f'{summary['pointing_error_mm_max']:.2f}'} mm; "
-          f"limit violations {summary['limit_violations']}; faults {len(summary['faults'])}")
+          f"not sure {summary['not_sure']}; pointing error median {_mm(summary['pointing_error_mm_median'])} mm, "
+          f"max {_mm(summary['pointing_error_mm_max'])} mm; limit violations {summary['limit_violations']}; "
+          f"faults {len(summary['faults'])}")
     print(f"run directory: {summary['run_dir']}")

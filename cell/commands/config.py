@@ -1,0 +1,41 @@
+"""`caliper-cell config`: write a commented starting configuration, or check one."""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("config", help="write a commented example cell.toml, or check a configuration file",
+                       description="With --example, print a commented starting configuration (mm and degrees) "
+                                   "or write it to --out. With --check FILE, validate FILE and print the values "
+                                   "in SI units, or the error with its line.")
+    mode = p.add_mutually_exclusive_group(required=True)
+    mode.add_argument("--example", action="store_true", help="print (or --out) the example configuration")
+    mode.add_argument("--check", type=Path, metavar="FILE", help="validate a configuration file")
+    p.add_argument("--out", type=Path, default=None, help="with --example: write here instead of stdout")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from cell.config import EXAMPLE_CONFIG, ConfigError, load_config
+
+    if args.example:
+        if args.out is None:
+            sys.stdout.write(EXAMPLE_CONFIG)
+            return 0
+        if args.out.exists():
+            print(f"caliper-cell config: {args.out} exists; not overwriting it", file=sys.stderr)
+            return 2
+        args.out.write_text(EXAMPLE_CONFIG)
+        print(f"wrote {args.out}")
+        return 0
+    try:
+        cfg = load_config(args.check)
+    except ConfigError as err:
+        print(f"caliper-cell config: {err}", file=sys.stderr)
+        return 2
+    for name, value in vars(cfg).items():
+        print(f"{name:22s} {value}")
+    return 0

@@ -1,0 +1,68 @@
+"""`caliper-cell run --config cell.toml`: the cell on the real UR arm and RealSense D455."""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "run", help="run the pick-and-point cell on the real UR arm and RealSense (hardware)",
+        description="Connect to the UR controller (ur-rtde) and the RealSense D455 named in the configuration, "
+                    "then run the cell until the selection policy is satisfied. Needs the robot in Remote "
+                    "Control mode and a hand-eye calibration file of THIS cell (caliper-cell calibrate "
+                    "--config ...). Faults stop the arm and wait for you to confirm before it returns home slowly.")
+    p.add_argument("--config", type=Path, required=True, help="cell TOML (caliper-cell config --example)")
+    p.add_argument("--runs-dir", type=Path, default=Path("runs"), help="where run directories go (default runs/)")
+    p.add_argument("--max-cycles", type=int, default=50, help="stop after this many cycles (default 50)")
+    p.add_argument("--report", type=Path, default=None, help="write the JSON summary here too")
+    p.set_defaults(func=run)
+
+
+def operator_confirm(message: str) -> bool:
+    """Ask at the terminal; anything but 'y' / Enter aborts. No terminal: never confirm."""
+    if not sys.stdin or not sys.stdin.isatty():
+        print(f"{message}\n(no terminal to confirm on: stopping)", file=sys.stderr)
+        return False
+    answer = input(f"{message}\n[Enter/y = continue, anything else = stop] ").strip().lower()
+    return answer in ("", "y", "yes")
+
+
+def run(args: argparse.Namespace) -> int:
+    from cell.artifacts import ArtifactError, load_cell_calibration, load_recognizer
+    from cell.config import ConfigError, load_config
+    from cell.cycle import CellDevices, CellRunner
+    from cell.records import RunRecorder, new_run_dir
+    from cell.report import write_report
+    from cell.sim_cell import plan_checker
+    from motion.kinematics import ArmModel
+    from motion.transforms import make_T
+    from perception.realsense import CameraError, RealSenseCamera
+
+    try:
+        config = load_config(args.config)
+        if not config.calibration_file:
+            raise ConfigError(f"{args.config}: [recognition] calibration_file is empty; the shipped calibration is "
+                              "the simulated cell's. Calibrate this cell first: caliper-cell calibrate --config "
+                              f"{args.config}")
+        from motion.ur_rtde_arm import UrRtdeArm
+
+        camera = RealSenseCamera(config.camera_serial, *config.camera_resolution, fps=config.camera_fps)
+        camera.start()
+        calibration = load_cell_calibration(config.calibration_file, camera.intrinsics)
+        recognizer = load_recognizer(config.inventory_dir)
+    except (ConfigError, ArtifactError, CameraError, ImportError) as err:
+        print(f"caliper-cell run: {err}", file=sys.stderr)
+        return 2
+    model = ArmModel.from_name(config.robot_model, T_flange_tcp=make_T(p=config.tcp_offset_m))
+    arm = UrRtdeArm(host=config.robot_host, model=model, frequency_hz=config.control_frequency_hz)
+    devices = CellDevices(arm=arm, camera=camera, recognizer=recognizer, T_flange_cam=calibration.T_flange_cam,
+                          model=model, checker=plan_checker(config, model, calibration.T_flange_cam),
+                          confirm=operator_confirm, truth=None, simulated=False)
+    runner = CellRunner(devices, config, RunRecorder(new_run_dir(args.runs_dir, "run")), max_cycles=args.max_cycles)
+    summary = runner.run()
+    print(runner.table())
+    print(f"run directory: {summary['run_dir']}")
+    write_report(args.report, summary)
+    return 0 if summary["final_state"] == "DONE" else 1
