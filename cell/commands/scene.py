@@ -13,13 +13,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         "scene", help="render a seeded simulated scene (RGB, depth, ground truth) to a folder",
         description="Drop parts on the simulated table by seed, settle them with physics, and save the wrist "
                     "camera's RGB (PNG), depth (16-bit PNG, millimetres), instance ids, an outside view and "
-                    "the ground truth (JSON). No hardware needed.")
+                    "the ground truth (JSON), in the benchmark layout. No hardware needed.")
     p.add_argument("--seed", type=int, default=0, help="scene seed (default 0)")
     p.add_argument("--parts", default=None,
                    help="comma-separated class names (default: one of the paper's deployment scenes, by seed)")
     p.add_argument("--resolution", default="1280x720", help="wrist camera WxH, 16:9 (default 1280x720)")
     p.add_argument("--no-noise", action="store_true", help="save clean renders (no depth-noise model)")
-    p.add_argument("--out", type=Path, default=Path("runs/scene"), help="output folder (default runs/scene)")
+    p.add_argument("--out", type=Path, default=Path("runs/scene"),
+                   help="output folder (default runs/scene): rgb/, depth/ (16-bit mm), instance_ids/, "
+                        "intrinsics.json, truth.json, outside_view.png; `caliper-cell recognize` reads it")
     p.add_argument("--report", type=Path, default=None, help="write a JSON summary to this file")
     p.set_defaults(func=run)
 
@@ -52,10 +54,15 @@ def run(args: argparse.Namespace) -> int:
     cam.start()
     frame = cam.capture()
     out = args.out
-    out.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(out / "rgb.png"), cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))
-    cv2.imwrite(str(out / "depth.png"), np.round(frame.depth * 1000).astype(np.uint16))
-    cv2.imwrite(str(out / "instance_ids.png"), (frame.meta["instance_ids"].astype(np.int32) + 1).astype(np.uint16))
+    from perception.benchmark.layout import write_depth, write_intrinsics, write_rgb
+
+    name = f"seed{args.seed:04d}.png"
+    for sub in ("rgb", "depth", "instance_ids"):
+        (out / sub).mkdir(parents=True, exist_ok=True)
+    write_rgb(out / "rgb" / name, frame.rgb)
+    write_depth(out / "depth" / name, frame.depth)
+    write_intrinsics(out / "intrinsics.json", frame.intrinsics)
+    cv2.imwrite(str(out / "instance_ids" / name), (frame.meta["instance_ids"].astype(np.int32) + 1).astype(np.uint16))
     outside, _, _ = scene.world.render(SCENE_CAMERA, depth=False, segmentation=False)
     cv2.imwrite(str(out / "outside_view.png"), cv2.cvtColor(outside, cv2.COLOR_RGB2BGR))
     truth = {
@@ -63,7 +70,8 @@ def run(args: argparse.Namespace) -> int:
         "T_world_cam": frame.meta["T_world_cam"].tolist(),
         "parts": [{"index": t.index, "class": t.cls, "coarse": t.coarse, "T_world_part": t.T_world_part.tolist(),
                    "visible_fraction": t.visible_fraction} for t in scene.truths],
-        "depth_png": "uint16 millimetres, 0 = invalid", "instance_ids_png": "uint16, 0 = no part, k + 1 = part k",
+        "files": {"rgb": f"rgb/{name}", "depth": f"depth/{name} (uint16 millimetres, 0 = invalid)",
+                  "instance_ids": f"instance_ids/{name} (uint16, 0 = no part, k + 1 = part k)"},
     }
     (out / "truth.json").write_text(json.dumps(truth, indent=2))
     print(f"scene seed {args.seed}: {len(scene.truths)} parts ({', '.join(classes)}) -> {out}/")

@@ -1,0 +1,34 @@
+"""The CLI: every sub-command loads and tells the truth in --help; config errors name the line."""
+import pytest
+
+from cell.cli import COMMANDS, build_parser, main
+
+
+def subcommand_names():
+    parser = build_parser()
+    action = next(a for a in parser._actions if a.dest == "command")
+    return sorted(action.choices)
+
+
+def test_every_command_module_registers():
+    assert len(subcommand_names()) == len(COMMANDS)
+
+
+@pytest.mark.parametrize("name", subcommand_names())
+def test_help_of_every_command(name, capsys):
+    if name == "sim-controller":
+        pytest.skip("passes its arguments through to the controller")
+    with pytest.raises(SystemExit) as info:
+        main([name, "--help"])
+    assert info.value.code == 0
+    assert len(capsys.readouterr().out) > 100
+
+
+def test_config_example_round_trips_and_errors_name_the_line(tmp_path, capsys):
+    path = tmp_path / "cell.toml"
+    assert main(["config", "--example", "--out", str(path)]) == 0
+    assert main(["config", "--check", str(path)]) == 0
+    path.write_text(path.read_text().replace("hover_height_mm = 60.0", "hover_height_mm = -5"))
+    assert main(["config", "--check", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert f"{path}:" in err and "hover_height_mm" in err
