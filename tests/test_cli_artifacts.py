@@ -1,0 +1,46 @@
+"""A dry run refuses damaged or mismatched saved files before anything moves, naming the file."""
+from pathlib import Path
+
+import pytest
+
+from cell.cli import main
+from cell.sim_enroll import enroll_from_simulation
+
+
+@pytest.fixture(scope="module")
+def inventory(tmp_path_factory):
+    path = tmp_path_factory.mktemp("inv") / "inventory"
+    enroll_from_simulation(path, ["nut_g", "screw_e"], views=2, seed=1)
+    return path
+
+
+def run_sim(tmp_path, *extra):
+    return main(["sim", "--parts", "nut_g", "--runs-dir", str(tmp_path / "runs"), *extra])
+
+
+def test_corrupted_calibration_is_refused(tmp_path, inventory, capsys):
+    bad = tmp_path / "calibration.json"
+    bad.write_text('{"format": "caliper-handeye", "format_version": 1, "T_flange_cam": [[1, 0')
+    assert run_sim(tmp_path, "--inventory", str(inventory), "--calibration", str(bad)) == 2
+    err = capsys.readouterr().err
+    assert str(bad) in err and ("corrupted" in err or "JSON" in err)
+    assert not (tmp_path / "runs").exists()               # refused before any run started
+
+
+def test_missing_calibration_says_how_to_make_one(tmp_path, inventory, capsys):
+    missing = tmp_path / "nope.json"
+    assert run_sim(tmp_path, "--inventory", str(inventory), "--calibration", str(missing)) == 2
+    assert "caliper-cell calibrate" in capsys.readouterr().err
+
+
+def test_corrupted_inventory_is_refused(tmp_path, inventory, capsys):
+    import shutil
+
+    broken = tmp_path / "broken_inventory"
+    shutil.copytree(inventory, broken)
+    bank = next((broken / "banks").glob("*.npz"))
+    bank.write_bytes(bank.read_bytes()[:100])             # truncated
+    assert run_sim(tmp_path, "--inventory", str(broken)) == 2
+    err = capsys.readouterr().err
+    assert str(broken) in err and ("sha256" in err or "truncated" in err)
+    assert not (tmp_path / "runs").exists()
