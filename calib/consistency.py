@@ -111,13 +111,17 @@ class DataLimits:
 
     min_views: fewest usable views; min_rotation_spread_deg: smallest second principal
     rotation spread (deg); max_spread_mm / max_spread_deg: largest RMS consistency spread of the
-    best closed-form solution; max_flange_distance_m / max_board_distance_m: translations beyond
-    these are taken as millimetres given for metres."""
+    best closed-form solution; max_mount_offset_m: the largest plausible distance of the camera
+    from the flange (a consistent result beyond it means swapped inputs); max_rms_px: the
+    refined reprojection RMS above which the result is refused; max_flange_distance_m /
+    max_board_distance_m: translations beyond these are taken as millimetres given for metres."""
 
     min_views: int = 3
     min_rotation_spread_deg: float = 5.0
     max_spread_mm: float = 10.0
     max_spread_deg: float = 2.0
+    max_mount_offset_m: float = 0.3
+    max_rms_px: float = 2.0
     max_flange_distance_m: float = 3.0
     max_board_distance_m: float = 5.0
 

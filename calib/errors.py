@@ -16,7 +16,7 @@ class DegenerateData(CalibrationError):
     `problem` is a short machine-readable code: `too_few_views`, `invalid_pose`,
     `millimetres`, `rotation_spread`, `inverted_flange_poses`, `inverted_target_poses`,
     `inverted_both`, `flange_millimetres`, `target_millimetres`, `inconsistent`,
-    `closed_form_failed`.
+    `closed_form_failed`, `reprojection`.
     """
 
     def __init__(self, problem: str, message: str) -> None:

@@ -51,9 +51,13 @@ def closed_form_hand_eye(T_base_flange: Sequence[np.ndarray], T_cam_target: Sequ
         raise ValueError(f"unknown hand-eye method {method!r}; choose one of {', '.join(CLOSED_FORM_METHODS)}")
     bf = np.asarray(T_base_flange, np.float64)
     ct = np.asarray(T_cam_target, np.float64)
-    R, t = cv2.calibrateHandEye(R_gripper2base=list(bf[:, :3, :3]), t_gripper2base=list(bf[:, :3, 3:4]),
-                                R_target2cam=list(ct[:, :3, :3]), t_target2cam=list(ct[:, :3, 3:4]),
-                                method=CLOSED_FORM_METHODS[method])
+    try:
+        R, t = cv2.calibrateHandEye(R_gripper2base=list(bf[:, :3, :3]), t_gripper2base=list(bf[:, :3, 3:4]),
+                                    R_target2cam=list(ct[:, :3, :3]), t_target2cam=list(ct[:, :3, 3:4]),
+                                    method=CLOSED_FORM_METHODS[method])
+    except cv2.error as err:
+        raise DegenerateData("closed_form_failed", f"cv2.calibrateHandEye ({method}) failed: {err.msg}; "
+                             "the poses are degenerate or their conventions are wrong") from err
     T = make_T(np.asarray(R), np.asarray(t).reshape(3))
     if not np.all(np.isfinite(T)) or abs(np.linalg.det(T[:3, :3]) - 1.0) > 1e-3:
         raise DegenerateData("closed_form_failed",
@@ -90,24 +94,37 @@ def _best(results: dict[str, ClosedFormResult]) -> ClosedFormResult | None:
     return min(results.values(), key=lambda r: r.spread_mm) if results else None
 
 
+def _acceptable(r: ClosedFormResult | None, limits: DataLimits) -> bool:
+    """Consistent views and a camera within max_mount_offset_m of the flange."""
+    return (r is not None and r.spread_mm <= limits.max_spread_mm and r.spread_deg <= limits.max_spread_deg
+            and float(np.linalg.norm(r.T_flange_cam[:3, 3])) <= limits.max_mount_offset_m)
+
+
 def diagnose_conventions(T_base_flange: np.ndarray, T_cam_target: np.ndarray, limits: DataLimits,
                          outline_target: np.ndarray = _DEFAULT_OUTLINE) -> DegenerateData:
     """The refusal for data no closed-form method makes consistent: tries the common mistakes
     (inverted pose lists, millimetres) and names the one that makes the data consistent."""
     base = _best(all_closed_form(T_base_flange, T_cam_target, outline_target))
-    base_txt = ("no closed-form method returned a valid rotation" if base is None else
-                f"the board pose in base differs between views by {base.spread_mm:.1f} mm / "
-                f"{base.spread_deg:.2f} deg RMS (limit {limits.max_spread_mm:g} mm / {limits.max_spread_deg:g} deg)")
+    if base is None:
+        base_txt = "no closed-form method returned a valid rotation"
+    elif base.spread_mm <= limits.max_spread_mm and base.spread_deg <= limits.max_spread_deg:
+        base_txt = (f"the views agree ({base.spread_mm:.1f} mm spread) but put the camera "
+                    f"{np.linalg.norm(base.T_flange_cam[:3, 3]):.2f} m from the flange (limit "
+                    f"{limits.max_mount_offset_m:g} m), the signature of swapped inputs")
+    else:
+        base_txt = (f"the board pose in base differs between views by {base.spread_mm:.1f} mm / "
+                    f"{base.spread_deg:.2f} deg RMS (limit {limits.max_spread_mm:g} mm / {limits.max_spread_deg:g} deg)")
     tried = []
     for code, (message, fix) in COMMON_MISTAKES.items():
         bf, ct = fix(T_base_flange, T_cam_target)
-        best = _best(all_closed_form(bf, ct, outline_target))
+        best = _best({m: r for m, r in all_closed_form(bf, ct, outline_target).items() if _acceptable(r, limits)})
         if best is not None:
             tried.append((best.spread_mm, best.spread_deg, code, message))
     tried.sort()
     if tried:
         mm, deg, code, message = tried[0]
-        if mm <= limits.max_spread_mm and deg <= limits.max_spread_deg and (base is None or mm < 0.3 * base.spread_mm):
+        far_mount = base is not None and np.linalg.norm(base.T_flange_cam[:3, 3]) > limits.max_mount_offset_m
+        if base is None or far_mount or mm < 0.3 * base.spread_mm:
             return DegenerateData(code, f"inconsistent hand-eye data: {base_txt}. Likely cause: {message} "
                                         f"(that makes the spread {mm:.1f} mm / {deg:.2f} deg)")
     return DegenerateData(
@@ -203,13 +220,16 @@ def solve_hand_eye(views: Sequence[BoardView], T_base_flange: Sequence[np.ndarra
     if best is None:
         raise diagnose_conventions(bf_all, ct_all, limits, outline)
     keep = np.ones(len(idx), bool)
-    if best.spread_mm > limits.max_spread_mm or best.spread_deg > limits.max_spread_deg:
+    if np.linalg.norm(best.T_flange_cam[:3, 3]) > limits.max_mount_offset_m and \
+            best.spread_mm <= limits.max_spread_mm and best.spread_deg <= limits.max_spread_deg:
+        raise diagnose_conventions(bf_all, ct_all, limits, outline)
+    if not _acceptable(best, limits):
         keep, dev = _reject_consistency_outliers(bf_all, ct_all, best.T_flange_cam, outline, options)
         if keep.sum() < max(limits.min_views, (len(idx) + 1) // 2):
             raise diagnose_conventions(bf_all, ct_all, limits, outline)
         closed = all_closed_form(bf_all[keep], ct_all[keep], outline)
         best = _best(closed)
-        if best is None or best.spread_mm > limits.max_spread_mm or best.spread_deg > limits.max_spread_deg:
+        if not _acceptable(best, limits):
             raise diagnose_conventions(bf_all, ct_all, limits, outline)
         for k in np.nonzero(~keep)[0]:
             rejected[idx[k]] = (f"consistency_outlier: its board pose in base is {dev[k]:.1f} mm off the others "
@@ -230,6 +250,11 @@ def solve_hand_eye(views: Sequence[BoardView], T_base_flange: Sequence[np.ndarra
         cov = ref.covariance[:6, :6]
         rot_std, trans_std = ref.rotation_std_deg, ref.translation_std_mm
         method = "refined"
+        if rms_px > limits.max_rms_px:
+            raise DegenerateData(
+                "reprojection", f"the refined calibration reprojects the corners with {rms_px:.2f} px RMS (limit "
+                f"{limits.max_rms_px:g} px): the intrinsics or the board definition do not match the images, or "
+                "the flange poses are not those of the images")
     else:
         per_view_px, residuals = {}, {}
         for i in idx:

@@ -1,7 +1,7 @@
 """Automatic calibration pose sets around a board.
 
 Camera viewpoints are sampled on a spherical cap in front of the board, each looking at
-(near) the board centre, tilted 12-35 deg off the board normal at azimuths spread by the
+(near) the board centre, tilted 15-40 deg off the board normal at azimuths spread by the
 golden angle and turned about the optical axis, so the relative rotations span three axes.
 A viewpoint is kept only when the whole board projects inside the image with a margin. Each
 is converted to a flange pose with the nominal (CAD) mount, T_base_flange = T_base_cam @
@@ -56,9 +56,9 @@ class ViewpointOptions:
     distance_range_m: allowed camera-board distances; aim_jitter_m: aim point offset on the
     board; margin_px: the board must stay this far inside the image."""
 
-    tilt_min_deg: float = 12.0
-    tilt_max_deg: float = 35.0
-    roll_spread_deg: float = 40.0
+    tilt_min_deg: float = 15.0
+    tilt_max_deg: float = 40.0
+    roll_spread_deg: float = 70.0
     board_fill: float = 0.5
     distance_jitter: float = 0.25
     distance_range_m: tuple[float, float] = (0.2, 1.2)

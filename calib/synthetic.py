@@ -15,7 +15,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from calib.target import BoardSpec, BoardView, board_pose
-from motion.transforms import inv_T, make_T
+from motion.transforms import inv_T, make_T, rot_x, rot_y, rot_z
 from perception.frames import Intrinsics
 
 
@@ -138,3 +138,26 @@ def look_at(eye: np.ndarray, target: np.ndarray, up_hint: np.ndarray) -> np.ndar
     y /= np.linalg.norm(y)
     x = np.cross(y, z)
     return make_T(np.column_stack([x, y, z]), eye)
+
+
+@dataclass(frozen=True)
+class ReferenceScene:
+    """A typical eye-in-hand cell for tests and benchmarks (no simulator needed): a D455-like
+    colour camera (1280 x 720, fx = fy = 640 px), a mount 82 mm off the tool axis rolled 90 deg
+    and tilted 12 deg, and the default board lying face up on the table in front of a UR5e."""
+
+    board: BoardSpec
+    intrinsics: Intrinsics
+    T_flange_cam: np.ndarray
+    T_base_target: np.ndarray
+
+
+def reference_scene(board: BoardSpec | None = None) -> ReferenceScene:
+    board = board or BoardSpec()
+    intrinsics = Intrinsics(640.0, 640.0, 642.9, 356.9, 1280, 720)
+    T_flange_cam = make_T(rot_z(np.deg2rad(90.0)) @ rot_x(np.deg2rad(12.0)) @ rot_y(np.deg2rad(1.3)),
+                          [0.0115, -0.082, 0.037])
+    # face up: target z (into the board) points down; the board's centre at (-0.45, -0.15, 0.005) m
+    R = rot_x(np.pi) @ rot_z(0.3)
+    T_base_target = make_T(R, np.array([-0.45, -0.15, 0.005]) - R @ board.centre_target)
+    return ReferenceScene(board, intrinsics, T_flange_cam, T_base_target)
