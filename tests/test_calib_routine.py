@@ -1,0 +1,102 @@
+"""The calibration routine against stand-in arm and camera objects (the protocols the cell
+implements for MuJoCo and hardware): automatic pose set, manual freedrive mode, report."""
+import json
+
+import numpy as np
+import pytest
+
+from calib.errors import CaptureAborted
+from calib.poses import generate_calibration_poses
+from calib.report import format_report, plot_report, report_dict, transform_error
+from calib.routine import CalibrationArm, CalibrationCamera, capture_manual, run_calibration
+from calib.synthetic import look_at, perturb_pose, reference_scene, render_board_image
+from calib.target import BoardDetector
+from motion import ArmModel, Unreachable
+from motion.transforms import inv_T, transform_points
+from perception.frames import Intrinsics, RGBDFrame
+
+SCENE = reference_scene()
+INTR = Intrinsics(320.0, 320.0, 321.2, 178.2, 640, 360)
+
+
+class StandInArm:
+    """Joint moves are exact; the reported flange pose carries controller noise."""
+
+    def __init__(self, model: ArmModel, q0: np.ndarray, rng: np.random.Generator) -> None:
+        self.model, self.q, self.rng, self.freedrive_log = model, np.asarray(q0, float), rng, []
+
+    def move_to(self, q):
+        self.q = np.asarray(q, float)
+
+    def read_q(self):
+        return self.q.copy()
+
+    def read_flange_pose(self):
+        return perturb_pose(self.model.fk(self.q), self.rng, 0.01, 5e-5)
+
+    def set_freedrive(self, enabled):
+        self.freedrive_log.append(enabled)
+
+
+class StandInCamera:
+    def __init__(self, arm: StandInArm, rng: np.random.Generator) -> None:
+        self.arm, self.rng = arm, rng
+
+    def capture(self):
+        T_cam_target = inv_T(self.arm.model.fk(self.arm.q) @ SCENE.T_flange_cam) @ SCENE.T_base_target
+        rgb = render_board_image(SCENE.board, INTR, T_cam_target, self.rng, px_per_square=60, supersample=2)
+        return RGBDFrame(rgb, np.zeros(INTR.shape, np.float32), INTR)
+
+
+@pytest.fixture(scope="module")
+def cell():
+    model = ArmModel.from_name("ur5e")
+    centre = transform_points(SCENE.T_base_target, SCENE.board.centre_target[None])[0]
+    T_base_cam = look_at(centre + [0.0, 0.0, 0.35], centre, np.array([1.0, 0.0, 0.0]))
+    q0 = model.ik(T_base_cam @ inv_T(SCENE.T_flange_cam), np.array([0, -np.pi / 2, np.pi / 2, -np.pi / 2, -np.pi / 2, 0]))
+    rng = np.random.default_rng(11)
+    arm = StandInArm(model, q0, rng)
+    return model, arm, StandInCamera(arm, rng), q0
+
+
+def test_automatic_routine_recovers_the_mount_from_a_cad_guess(tmp_path, cell):
+    model, arm, camera, q0 = cell
+    assert isinstance(arm, CalibrationArm) and isinstance(camera, CalibrationCamera)
+    cad = perturb_pose(SCENE.T_flange_cam, np.random.default_rng(1), 0.7, 0.003)   # CAD mount, off by mm / deg
+    pose_set = generate_calibration_poses(SCENE.board, INTR, SCENE.T_base_target, cad, ik=model.ik,
+                                          is_collision_free=lambda q: True, q_start=q0,
+                                          rng=np.random.default_rng(2), n_poses=16, unreachable=(Unreachable,))
+    lines = []
+    out = run_calibration(arm, camera, SCENE.board, pose_set, capture_dir=tmp_path / "cap", robot_model="ur5e",
+                          settle_s=0.0, sleep=lambda s: None, log=lines.append)
+    assert len(lines) == 16 and (tmp_path / "cap" / "capture.json").exists()
+    rot, trans = transform_error(out.result.T_flange_cam, SCENE.T_flange_cam)
+    assert rot < 0.1 and trans < 0.5, (rot, trans)
+    rep = report_dict(out.result, SCENE.T_flange_cam, INTR)
+    for key in ("views_used", "views_rejected", "rotation_error_deg", "translation_error_mm", "opencv_best_method",
+                "opencv_best_rotation_error_deg", "opencv_best_translation_error_mm", "consistency_spread_mm"):
+        assert key in rep
+    json.dumps(rep)
+    assert plot_report(out.result, tmp_path / "report.png").stat().st_size > 10_000
+    assert "views used" in format_report(out.result)
+
+
+def test_manual_mode_takes_a_view_per_enter_and_releases_freedrive(cell):
+    model, arm, camera, q0 = cell
+    pose_set = generate_calibration_poses(SCENE.board, INTR, SCENE.T_base_target, SCENE.T_flange_cam, ik=model.ik,
+                                          is_collision_free=lambda q: True, q_start=q0,
+                                          rng=np.random.default_rng(3), n_poses=15, unreachable=(Unreachable,))
+    script = iter(list(pose_set.q[:5]) + ["q"])
+
+    def operator(prompt):          # the operator moves the arm in freedrive, then presses Enter
+        step = next(script)
+        if isinstance(step, str):
+            return step
+        arm.move_to(step)
+        return ""
+
+    records = capture_manual(arm, camera, BoardDetector(SCENE.board), n_views=15, input_fn=operator, log=lambda s: None)
+    assert len(records) == 5 and all(r.board_view.accepted for r in records)
+    assert arm.freedrive_log[0] is True and arm.freedrive_log[-1] is False
+    with pytest.raises(CaptureAborted, match="only 0 usable"):
+        capture_manual(arm, camera, BoardDetector(SCENE.board), input_fn=lambda p: "q", log=lambda s: None)
