@@ -15,6 +15,7 @@ COMMANDS: tuple[str, ...] = (
     "cell.commands.sim",
     "cell.commands.run",
     "cell.commands.config",
+    "cell.commands.calibrate",
     "cell.commands.recognize",
     "cell.commands.enroll",
     "cell.commands.export_dinov2",

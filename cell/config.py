@@ -60,6 +60,8 @@ class CellConfig:
     min_margin: float = 0.02
     min_posterior: float = 0.5
     max_size_z: float = 4.0
+    board: dict = field(default_factory=lambda: {"squares_x": 7, "squares_y": 5, "square_mm": 30.0,
+                                                 "marker_mm": 22.0, "dictionary": "DICT_5X5_100", "legacy": False})
     capture_retries: int = 3
     state_timeout_s: float = 30.0
     source: str = "<defaults>"
@@ -106,6 +108,14 @@ requested_class = ""           # with requested_class, e.g. "nut_b"
 min_margin = 0.02              # refuse to point when the fused score margin is below this
 min_posterior = 0.5            # ... or when the top class's softmax posterior is below this
 max_size_z = 4.0               # ... or when the measured size is this many sigma off the class profile
+
+[board]                        # the ChArUco calibration board (caliper-cell calibrate --print-board)
+squares_x = 7
+squares_y = 5
+square_mm = 30.0
+marker_mm = 22.0
+dictionary = "DICT_5X5_100"
+legacy = false                 # true for boards printed by OpenCV < 4.6 tools
 
 [cycle]
 capture_retries = 3            # captures tried before a camera fault
@@ -180,7 +190,7 @@ def parse_config(text: str, path: str = "<string>") -> CellConfig:
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"{path}: not valid TOML: {err}") from err
     r = _Reader(path, text, data)
-    known = {"robot", "poses", "workspace", "obstacles", "camera", "recognition", "cycle"}
+    known = {"robot", "poses", "workspace", "obstacles", "camera", "recognition", "board", "cycle"}
     for key in data:
         if key not in known:
             raise ConfigError(f"{path}: unknown section [{key}]; known sections: {', '.join(sorted(known))}")
@@ -214,6 +224,14 @@ def parse_config(text: str, path: str = "<string>") -> CellConfig:
     if np.any(resolution <= 0) or np.any(resolution != np.round(resolution)):
         raw = r.get("camera", "resolution", None)
         raise r.fail("camera", "resolution", f"must be two positive integers (e.g. [1280, 720]), got {raw}")
+    board = dict(d.board, **data.get("board", {}))
+    try:
+        from calib.target import BoardSpec
+
+        BoardSpec.from_dict(board)
+    except ValueError as err:
+        line = _line_of(text, "board", next(iter(data.get("board", {"x": 0}))))
+        raise ConfigError(f"{path}:{line or ''} [board]: {err}") from err
     policy = r.string("recognition", "selection_policy", d.selection_policy, SELECTION_POLICIES)
     requested = r.string("recognition", "requested_class", d.requested_class)
     if policy == "requested_class" and not requested:
@@ -240,6 +258,7 @@ def parse_config(text: str, path: str = "<string>") -> CellConfig:
         min_margin=r.number("recognition", "min_margin", d.min_margin, 0.0, 1.0),
         min_posterior=r.number("recognition", "min_posterior", d.min_posterior, 0.0, 1.0),
         max_size_z=r.number("recognition", "max_size_z", d.max_size_z, 0.5, 100.0),
+        board=board,
         capture_retries=int(r.number("cycle", "capture_retries", d.capture_retries, 1, 20)),
         state_timeout_s=r.number("cycle", "state_timeout_s", d.state_timeout_s, 1.0, 3600.0),
         source=path,

@@ -44,10 +44,13 @@ _PRINCIPAL_OFFSET_NATIVE = (3.4, -2.6)   # px at 1280 x 720: cx = 639.5 + 3.4, c
 HOUSING_SIZE_M = (0.124, 0.029, 0.026)
 HOUSING_CENTRE_IN_CAM = (-0.018, 0.0, -0.013)
 
-# Ground truth of the wrist mount (flange -> camera optical frame). Deliberately non-trivial:
-# the camera sits 82 mm off the tool axis, 37 mm above the flange face, rolled 90 deg so the
-# image x axis runs along the flange's -y, tilted 12 deg towards the tool axis, with a 1.3 deg
-# and 0.7 deg assembly error. Hand-eye calibration must recover this.
+# The wrist mount as designed (the CAD drawing): the camera 80 mm off the tool axis, 35 mm above
+# the flange face, rolled 90 deg so the image x axis runs along the flange's -y, tilted 12 deg
+# towards the tool axis. Calibration starts from this guess.
+DESIGN_T_FLANGE_CAM = make_T(rot_z(np.deg2rad(90.0)) @ rot_x(np.deg2rad(12.0)), (0.012, -0.080, 0.035))
+
+# Ground truth of the mount as assembled: the design plus a 1.3 deg / 0.7 deg assembly error and
+# a couple of millimetres. Hand-eye calibration must recover this; only the simulator knows it.
 TRUE_T_FLANGE_CAM = make_T(
     rot_z(np.deg2rad(90.0)) @ rot_x(np.deg2rad(12.0)) @ rot_y(np.deg2rad(1.3)) @ rot_z(np.deg2rad(0.7)),
     (0.0115, -0.082, 0.037),

@@ -1,0 +1,130 @@
+"""Hand-eye calibration of the simulated cell, end to end, and its check against ground truth.
+
+A ChArUco board lies on the table; the simulated UR5e (with its factory calibration) visits an
+automatically generated, collision-checked pose set while the simulated D455 (noise on)
+captures. The board pose for pose generation is estimated from one capture at home with the
+camera mount's design (CAD) values, as on a real cell. Flange poses come from the robot's own
+kinematics (`SimArm.flange_pose`, like getActualTCPPose with a zero TCP offset). The solved
+T_flange_cam is compared with the mount's ground truth, and parts are back-projected with it
+and compared with their true centroids.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from calib.board_print import board_image
+from calib.calibration_file import save_calibration
+from calib.poses import generate_calibration_poses
+from calib.report import report_dict
+from calib.routine import RoutineResult, run_calibration
+from calib.target import BoardDetector, BoardSpec
+from cell.backproject import part_point_in_base
+from cell.config import CellConfig
+from cell.sim_cell import GroundTruth, build_sim_scene, plan_checker
+from motion.kinematics import ArmModel
+from motion.trajectory import JointGoal, TrajectoryPlanner
+from motion.transforms import make_T
+from sim.d455 import DESIGN_T_FLANGE_CAM, TRUE_T_FLANGE_CAM, DepthNoiseModel
+from sim.factory_calibration import default_true_arm
+from sim.rigs import board_on_table
+from sim.scenes import PAPER_SCENES
+from sim.sim_arm import SimArm
+from sim.sim_camera import SimCamera
+from sim.world import WorldSpec, build_world
+from motion.arm_spec import load_arm_spec
+
+CALIBRATION_SPEED = 0.3
+
+
+class _CheckedArm:
+    """calib.routine's arm on SimArm: every move planned with ruckig and checked before it runs."""
+
+    def __init__(self, arm: SimArm, planner: TrajectoryPlanner, checker):
+        self.arm, self.planner, self.checker = arm, planner, checker
+
+    def move_to(self, q: np.ndarray) -> None:
+        plan = self.planner.plan(self.arm.q(), [JointGoal(np.asarray(q, float), "calibration pose")],
+                                 CALIBRATION_SPEED)
+        self.checker.check(plan)
+        self.arm.execute(plan)
+
+    def read_q(self) -> np.ndarray:
+        return self.arm.q()
+
+    def read_flange_pose(self) -> np.ndarray:
+        return self.arm.flange_pose()
+
+
+@dataclass
+class SimCalibration:
+    routine: RoutineResult
+    report: dict
+    calibration_file: Path
+
+
+def calibrate_in_simulation(out_file: str | Path, seed: int = 0, config: CellConfig = CellConfig(),
+                            n_poses: int = 20, board: BoardSpec = BoardSpec(), capture_dir: str | Path | None = None,
+                            log=print) -> SimCalibration:
+    """Run the whole routine in MuJoCo, save the calibration file, and report against the truth."""
+    rng = np.random.default_rng(seed)
+    image = cv2.cvtColor(board_image(board, px_per_square=96, quiet_zone_squares=0.0), cv2.COLOR_GRAY2RGB)
+    placement = board_on_table(image, board.squares_x * board.square_m, board.squares_y * board.square_m,
+                               centre_xy=(0.02, -0.47), yaw_rad=rng.uniform(-0.3, 0.3))
+    tcp = make_T(p=config.tcp_offset_m)
+    nominal = load_arm_spec(config.robot_model)
+    world = build_world(WorldSpec(arm=config.robot_model, resolution=config.camera_resolution, board=placement,
+                                  true_arm=default_true_arm(nominal), T_flange_tcp=tcp))
+    world.set_arm_q(config.home_q)
+    model = ArmModel.from_name(config.robot_model, T_flange_tcp=tcp)
+    sim_arm = SimArm(world, model, control_period_s=1.0 / config.control_frequency_hz, encoder_noise_rad=1e-5,
+                     rng=np.random.default_rng(seed + 1))
+    sim_arm.connect()
+    camera = SimCamera(world, np.random.default_rng(seed + 2), noise=DepthNoiseModel())
+    camera.start()
+    intr = camera.intrinsics
+    checker = plan_checker(config, model, DESIGN_T_FLANGE_CAM)
+    arm = _CheckedArm(sim_arm, TrajectoryPlanner(model, dt=sim_arm.control_period_s), checker)
+
+    # the board's pose, roughly: one view from home through the mount's design values
+    view = BoardDetector(board).detect(camera.capture().rgb, intr)
+    if view.T_cam_target is None:
+        raise RuntimeError(f"the board is not visible from home: {view.reason} ({view.detail})")
+    T_base_target_guess = arm.read_flange_pose() @ DESIGN_T_FLANGE_CAM @ view.T_cam_target
+    poses = generate_calibration_poses(board, intr, T_base_target_guess, DESIGN_T_FLANGE_CAM, ik=model.ik,
+                                       is_collision_free=lambda q: not checker.collisions(q),
+                                       q_start=config.home_q, rng=rng, n_poses=n_poses)
+    log(f"{len(poses.q)} calibration poses, rotation spread {np.round(poses.rotation_spread_deg, 1).tolist()} deg")
+    routine = run_calibration(arm, camera, board, poses, capture_dir=capture_dir, robot_model=config.robot_model,
+                              robot_serial="SIM-UR5E", settle_s=0.0, sleep=lambda _s: None, log=log)
+    path = save_calibration(out_file, routine.result, intr, robot_model=config.robot_model, robot_serial="SIM-UR5E",
+                            board=board)
+    report = report_dict(routine.result, TRUE_T_FLANGE_CAM, intr)
+    report["calibration_file"] = str(path)
+    report.update(backprojection_check(routine.result.T_flange_cam, config, seed))
+    return SimCalibration(routine, report, path)
+
+
+def backprojection_check(T_flange_cam: np.ndarray, config: CellConfig, seed: int) -> dict:
+    """Back-project every part of a paper scene with `T_flange_cam` and compare with the truth (mm)."""
+    scene = build_sim_scene(PAPER_SCENES[0], seed + 500, config)
+    model = ArmModel.from_name(config.robot_model, T_flange_tcp=make_T(p=config.tcp_offset_m))
+    arm = SimArm(scene.world, model)
+    arm.connect()
+    camera = SimCamera(scene.world, np.random.default_rng(seed + 3), noise=DepthNoiseModel())
+    camera.start()
+    frame = camera.capture()
+    truth = GroundTruth(scene)
+    errors = []
+    for k in range(len(scene.truths)):
+        mask = frame.meta["instance_ids"] == k
+        if mask.sum() < 30:
+            continue
+        p = part_point_in_base(frame, mask, arm.flange_pose(), T_flange_cam)
+        errors.append(1000 * float(np.linalg.norm(p - truth.identify(frame, mask)[2])))
+    scene.world.close()
+    return {"backprojection_error_mm_max": max(errors), "backprojection_error_mm_median": float(np.median(errors)),
+            "backprojection_parts": len(errors)}

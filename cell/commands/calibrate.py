@@ -1,0 +1,151 @@
+"""`caliper-cell calibrate`: eye-in-hand hand-eye calibration (simulated, on hardware, or offline)."""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "calibrate", help="hand-eye calibration of the wrist camera (T_flange_cam): --sim, --config or --from-capture",
+        description="Find T_flange_cam from views of a ChArUco board. --sim runs the whole routine in MuJoCo "
+                    "(board on the table, simulated UR5e and D455 with noise) and compares with the ground truth. "
+                    "--config cell.toml runs it on the UR + RealSense: automatic collision-checked poses around "
+                    "the board, or --manual (freedrive the arm, Enter to capture). --from-capture DIR re-solves "
+                    "saved captures offline. All OpenCV closed-form methods are run, then a joint refinement "
+                    "over every corner; bad data is refused with the reason.")
+    mode = p.add_mutually_exclusive_group(required=True)
+    mode.add_argument("--sim", action="store_true", help="calibrate the simulated cell")
+    mode.add_argument("--config", type=Path, help="calibrate the real cell described by this TOML")
+    mode.add_argument("--from-capture", type=Path, metavar="DIR", help="re-solve a saved capture directory")
+    mode.add_argument("--print-board", type=Path, metavar="OUT", help="write the board as OUT.png and OUT.pdf "
+                      "(true scale, with a 100 mm scale bar) and exit")
+    p.add_argument("--out", type=Path, default=Path("runs/calibration.json"),
+                   help="calibration file to write (default runs/calibration.json)")
+    p.add_argument("--capture-dir", type=Path, default=None, help="also save the captures here (images + poses)")
+    p.add_argument("--poses", type=int, default=20, help="automatic poses (15-25, default 20)")
+    p.add_argument("--manual", action="store_true", help="with --config: freedrive + Enter instead of auto poses")
+    p.add_argument("--seed", type=int, default=0, help="with --sim: board placement and pose sampling seed")
+    p.add_argument("--plot", type=Path, default=None, help="write the residual plot (PNG) here")
+    p.add_argument("--report", type=Path, default=None, help="write the JSON report to this file")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from calib.errors import CalibrationError
+    from calib.report import format_report, plot_report
+    from cell.report import write_report
+
+    try:
+        if args.print_board:
+            return _print_board(args)
+        if args.sim:
+            from cell.calibrate_sim import calibrate_in_simulation
+
+            sim = calibrate_in_simulation(args.out, seed=args.seed, n_poses=args.poses, capture_dir=args.capture_dir)
+            result, report = sim.routine.result, sim.report
+        elif args.from_capture:
+            from calib.calibration_file import save_calibration
+            from calib.capture_store import solve_from_capture
+            from calib.report import report_dict
+
+            offline = solve_from_capture(args.from_capture)
+            result, capture = offline.result, offline.capture
+            save_calibration(args.out, result, capture.intrinsics, robot_model=capture.robot_model,
+                             robot_serial=capture.robot_serial, board=capture.board)
+            report = report_dict(result, None, capture.intrinsics)
+        else:
+            result, report = _calibrate_hardware(args)
+    except (CalibrationError, ValueError, RuntimeError, ImportError) as err:
+        print(f"caliper-cell calibrate: {err}", file=sys.stderr)
+        return 2
+    report["calibration_file"] = str(args.out)
+    print(format_report(result))
+    for key in ("rotation_error_deg", "translation_error_mm", "opencv_best_method", "opencv_best_rotation_error_deg",
+                "opencv_best_translation_error_mm", "backprojection_error_mm_max"):
+        if key in report:
+            print(f"{key:34s} {report[key]}")
+    print(f"calibration file: {args.out}")
+    if args.plot:
+        plot_report(result, args.plot)
+    write_report(args.report, report)
+    return 0
+
+
+def _print_board(args: argparse.Namespace) -> int:
+    from calib.board_print import render_board_pdf, render_board_png
+    from calib.target import BoardSpec
+    from cell.config import CellConfig, load_config
+
+    cfg = load_config(args.config) if args.config else CellConfig()
+    spec = BoardSpec.from_dict(cfg.board)
+    png = render_board_png(spec, args.print_board.with_suffix(".png"))
+    pdf = render_board_pdf(spec, args.print_board.with_suffix(".pdf"))
+    print(f"wrote {png} and {pdf}: print at 100 % and check the 100 mm scale bar")
+    return 0
+
+
+def _calibrate_hardware(args: argparse.Namespace):
+    """The routine on the UR + RealSense named in the configuration."""
+    import numpy as np
+
+    from calib.calibration_file import save_calibration
+    from calib.poses import generate_calibration_poses
+    from calib.report import report_dict
+    from calib.routine import run_calibration
+    from calib.target import BoardDetector, BoardSpec
+    from cell.config import load_config
+    from cell.sim_cell import plan_checker
+    from motion.kinematics import ArmModel
+    from motion.trajectory import JointGoal, TrajectoryPlanner
+    from motion.transforms import make_T
+    from motion.ur_rtde_arm import UrRtdeArm
+    from perception.realsense import RealSenseCamera
+    from sim.d455 import DESIGN_T_FLANGE_CAM
+
+    cfg = load_config(args.config)
+    board = BoardSpec.from_dict(cfg.board)
+    model = ArmModel.from_name(cfg.robot_model, T_flange_tcp=make_T(p=cfg.tcp_offset_m))
+    camera = RealSenseCamera(cfg.camera_serial, *cfg.camera_resolution, fps=cfg.camera_fps)
+    arm = UrRtdeArm(host=cfg.robot_host, model=model, frequency_hz=cfg.control_frequency_hz)
+    checker = plan_checker(cfg, model, DESIGN_T_FLANGE_CAM)
+    planner = TrajectoryPlanner(model, dt=1.0 / cfg.control_frequency_hz)
+
+    class Arm:
+        def move_to(self, q):
+            plan = planner.plan(arm.q(), [JointGoal(np.asarray(q, float), "calibration pose")], 0.2)
+            checker.check(plan)
+            arm.execute(plan)
+
+        def read_q(self):
+            return arm.q()
+
+        def read_flange_pose(self):
+            return arm.flange_pose()
+
+        def set_freedrive(self, on: bool):
+            arm.set_freedrive(on)
+
+    camera.start()
+    arm.connect()
+    try:
+        intr = camera.intrinsics
+        poses = None
+        if not args.manual:
+            view = BoardDetector(board).detect(camera.capture().rgb, intr)
+            if view.T_cam_target is None:
+                raise RuntimeError(f"the board is not visible from the current pose: {view.detail}; "
+                                   "move the arm so the camera sees the whole board, or use --manual")
+            T_base_target = arm.flange_pose() @ DESIGN_T_FLANGE_CAM @ view.T_cam_target
+            poses = generate_calibration_poses(board, intr, T_base_target, DESIGN_T_FLANGE_CAM, ik=model.ik,
+                                               is_collision_free=lambda q: not checker.collisions(q),
+                                               q_start=arm.q(), rng=np.random.default_rng(args.seed),
+                                               n_poses=args.poses)
+        routine = run_calibration(Arm(), camera, board, poses, capture_dir=args.capture_dir,
+                                  robot_model=cfg.robot_model)
+        save_calibration(args.out, routine.result, intr, robot_model=cfg.robot_model, board=board)
+        return routine.result, report_dict(routine.result, None, intr)
+    finally:
+        camera.stop()
+        arm.close()
