@@ -124,13 +124,16 @@ class Calibration:
 
 
 def calibrate(scores: np.ndarray, L: np.ndarray, labels: np.ndarray,
-              thetas: np.ndarray | None = None, lambdas: np.ndarray | None = None) -> Calibration:
+              thetas: np.ndarray | None = None, lambdas: np.ndarray | None = None,
+              prior: FusionParams = FusionParams()) -> Calibration:
     """Grid search of (theta, lambda) maximising accuracy on labelled detections.
 
     scores, L: (Q, C) appearance scores and normalised size log-likelihoods; labels: (Q,) true
-    class indices. Tie-break among grid points of equal (maximal) accuracy: the smallest theta
-    (fusion fires on the fewest detections), then the smallest lambda (the weakest size
-    weight): the most conservative setting that the data support.
+    class indices. Tie-break among grid points of equal (maximal) accuracy: the one closest to
+    `prior` (the paper's theta = 0.12, lambda = 0.0173), in grid-normalised units (theta over
+    the grid's span, log lambda over its span). Labelled data that cannot tell settings apart
+    (e.g. RLI12, which holds no scale-degenerate pair) thus keep the paper's values instead of
+    switching fusion off; data that can, move them.
     """
     s = np.atleast_2d(np.asarray(scores, dtype=np.float64))
     Lm = np.atleast_2d(np.asarray(L, dtype=np.float64))
@@ -146,7 +149,12 @@ def calibrate(scores: np.ndarray, L: np.ndarray, labels: np.ndarray,
         for j, lam in enumerate(lambdas):
             acc[i, j] = np.mean(np.argmax(s + lam * fired * Lm, axis=1) == y)
     best = acc.max()
-    i, j = np.argwhere(acc == best)[0]  # row-major: smallest theta first, then smallest lambda
+    ties = np.argwhere(acc == best)
+    t_span = max(float(thetas[-1] - thetas[0]), 1e-12)
+    l_span = max(float(np.log(lambdas[-1] / lambdas[0])), 1e-12)
+    dist = (((thetas[ties[:, 0]] - prior.theta) / t_span) ** 2
+            + (np.log(lambdas[ties[:, 1]] / prior.lam) / l_span) ** 2)
+    i, j = ties[int(np.argmin(dist))]   # first of equals in row-major order: smaller theta, then lambda
     return Calibration(FusionParams(float(thetas[i]), float(lambdas[j])), float(best), thetas, lambdas, acc)
 
 

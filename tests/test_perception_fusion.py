@@ -114,8 +114,12 @@ def test_calibrate_grid_and_tie_break():
     y = np.array([0, 0])
     cal = calibrate(s, L, y, thetas=np.array([0.0, 0.01, 0.03, 0.5]), lambdas=np.array([0.001, 0.01, 0.1]))
     assert cal.accuracy == 1.0
-    # lam * 3.99 must beat the 0.02 gap: lambda 0.01 is the smallest that does; theta must exceed 0.02
+    # lam * 3.99 must beat the 0.02 gap (lambda >= 0.01) and theta must exceed 0.02; of the tied
+    # settings, (0.03, 0.01) is the closest to the paper's (0.12, 0.0173)
     assert cal.params == FusionParams(theta=0.03, lam=0.01)
+    # data that cannot tell settings apart keep the prior
+    flat = calibrate(np.array([[0.9, 0.1]]), np.zeros((1, 2)), np.array([0]))
+    assert flat.params.theta == pytest.approx(0.12) and flat.params.lam == pytest.approx(0.0173, rel=0.2)
     assert cal.grid_accuracy.shape == (4, 3)
     with pytest.raises(ValueError, match="one label per detection"):
         calibrate(s, L, np.array([0]))
