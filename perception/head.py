@@ -12,6 +12,7 @@ from __future__ import annotations
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -84,7 +85,6 @@ def train_head(support_feats: np.ndarray, support_labels: np.ndarray, query_feat
     thread count; num_threads=1 by default: the episodes are tiny and thread hand-off dominates
     (measured 50x slower with 2 threads on a shared 2-core machine)."""
     import torch
-    from tqdm import tqdm
 
     sf, qf = np.asarray(support_feats, np.float32), np.asarray(query_feats, np.float32)
     sl, ql = np.asarray(support_labels), np.asarray(query_labels)
@@ -99,12 +99,38 @@ def train_head(support_feats: np.ndarray, support_labels: np.ndarray, query_feat
     prev_threads = torch.get_num_threads()
     torch.set_num_threads(num_threads)
     try:
-        return _train(sf, sl, qf, ql, s_idx, q_idx, classes, config, progress)
+        return run_episodes(sf, qf, s_idx, q_idx, classes, config, soft_nn_loss, "head episodes", progress)
     finally:
         torch.set_num_threads(prev_threads)
 
 
-def _train(sf, sl, qf, ql, s_idx, q_idx, classes, config: EpisodeConfig, progress: bool):
+def soft_nn_loss(es, eq, n_way: int, config: EpisodeConfig):
+    """Soft nearest-neighbour loss of one episode: mean over queries of -log p(y_q | q) with
+    p(c | q) = sum_{s in S_c} exp(<q, s>/tau) / sum_{s in S} exp(<q, s>/tau). es (n_way*k_shot, E)
+    and eq (n_way*n_query, E) unit embeddings, grouped by episode class in order."""
+    import torch
+
+    s_lab = torch.arange(n_way).repeat_interleave(config.k_shot)
+    q_lab = torch.arange(n_way).repeat_interleave(config.n_query)
+    logits = eq @ es.T / config.tau  # (nq, ns)
+    same = q_lab[:, None] == s_lab[None, :]
+    log_num = torch.logsumexp(logits.masked_fill(~same, float("-inf")), dim=1)
+    return (torch.logsumexp(logits, dim=1) - log_num).mean()
+
+
+def run_episodes(sf: np.ndarray, qf: np.ndarray, s_idx: dict, q_idx: dict, classes: list,
+                 config: EpisodeConfig, episode_loss: Callable, desc: str, progress: bool,
+                 supports_first: bool = False):
+    """Train a fresh `build_head` with AdamW over `config.episodes` sim-to-real episodes; returns
+    (torch head in eval mode, per-episode losses (E,)).
+
+    sf (Ns, D) / qf (Nq, D) float32 support / query features; s_idx / q_idx map each class in
+    `classes` (>= 2, present in both) to its row indices. Each episode draws n_way classes, then
+    k_shot support and n_query query rows per class (with replacement only where a class has too
+    few) from a numpy Generator seeded with config.seed, and minimises
+    `episode_loss(es, eq, n_way, config)` on their head embeddings (see `soft_nn_loss`).
+    supports_first draws all classes' supports before any queries instead of class by class: the
+    same distribution, kept so each trainer's seeded runs reproduce the heads it trained before."""
     import torch
     from tqdm import tqdm
 
@@ -114,22 +140,20 @@ def _train(sf, sl, qf, ql, s_idx, q_idx, classes, config: EpisodeConfig, progres
     S, Q = torch.from_numpy(sf), torch.from_numpy(qf)
     n_way = min(config.n_way, len(classes))
     losses = np.empty(config.episodes)
+
+    def draw(pool: np.ndarray, n: int) -> np.ndarray:
+        return rng.choice(pool, n, replace=len(pool) < n)
+
     head.train()
-    for ep in tqdm(range(config.episodes), desc="head episodes", disable=not progress):
-        way = rng.choice(len(classes), n_way, replace=False)
-        s_rows, q_rows = [], []
-        for c in (classes[i] for i in way):
-            pool_s, pool_q = s_idx[c], q_idx[c]
-            s_rows.append(rng.choice(pool_s, config.k_shot, replace=len(pool_s) < config.k_shot))
-            q_rows.append(rng.choice(pool_q, config.n_query, replace=len(pool_q) < config.n_query))
-        s_rows, q_rows = np.concatenate(s_rows), np.concatenate(q_rows)
-        s_lab = torch.arange(n_way).repeat_interleave(config.k_shot)
-        q_lab = torch.arange(n_way).repeat_interleave(config.n_query)
-        es, eq = head(S[s_rows]), head(Q[q_rows])
-        logits = eq @ es.T / config.tau  # (nq, ns)
-        same = q_lab[:, None] == s_lab[None, :]
-        log_num = torch.logsumexp(logits.masked_fill(~same, float("-inf")), dim=1)
-        loss = (torch.logsumexp(logits, dim=1) - log_num).mean()
+    for ep in tqdm(range(config.episodes), desc=desc, disable=not progress):
+        way = [classes[i] for i in rng.choice(len(classes), n_way, replace=False)]
+        if supports_first:
+            s_rows = [draw(s_idx[c], config.k_shot) for c in way]
+            q_rows = [draw(q_idx[c], config.n_query) for c in way]
+        else:
+            pairs = [(draw(s_idx[c], config.k_shot), draw(q_idx[c], config.n_query)) for c in way]
+            s_rows, q_rows = [s for s, _ in pairs], [q for _, q in pairs]
+        loss = episode_loss(head(S[np.concatenate(s_rows)]), head(Q[np.concatenate(q_rows)]), n_way, config)
         opt.zero_grad()
         loss.backward()
         opt.step()

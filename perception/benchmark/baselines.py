@@ -4,9 +4,8 @@ regression on frozen backbone features. Torch trains both; inputs/outputs are nu
 from __future__ import annotations
 
 import numpy as np
-from tqdm import tqdm
 
-from perception.head import EpisodeConfig, HeadError, build_head, l2_normalise
+from perception.head import EpisodeConfig, HeadError, l2_normalise, run_episodes
 
 
 def train_protonet_head(support_feats: np.ndarray, support_labels: np.ndarray, query_feats: np.ndarray,
@@ -14,8 +13,6 @@ def train_protonet_head(support_feats: np.ndarray, support_labels: np.ndarray, q
     """Head D -> 512 -> 256 (perception.head.build_head) trained with the prototypical loss:
     p(c | q) = softmax_c(<q, mean(S_c)/|mean(S_c)|> / tau), supports from `support_*` (rendered),
     queries from `query_*` (real). Returns (torch head, losses (E,))."""
-    import torch
-
     sf, qf = np.asarray(support_feats, np.float32), np.asarray(query_feats, np.float32)
     sl, ql = np.asarray(support_labels), np.asarray(query_labels)
     classes = sorted(set(sl.tolist()) & set(ql.tolist()))
@@ -23,30 +20,20 @@ def train_protonet_head(support_feats: np.ndarray, support_labels: np.ndarray, q
         raise HeadError(f"ProtoNet episodes need >= 2 classes in both pools, found {len(classes)}")
     s_idx = {c: np.flatnonzero(sl == c) for c in classes}
     q_idx = {c: np.flatnonzero(ql == c) for c in classes}
-    rng = np.random.default_rng(config.seed)
-    head = build_head(sf.shape[1], config.seed)
-    opt = torch.optim.AdamW(head.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    S, Q = torch.from_numpy(sf), torch.from_numpy(qf)
-    n_way = min(config.n_way, len(classes))
-    losses = np.empty(config.episodes)
-    head.train()
-    for ep in tqdm(range(config.episodes), desc="protonet episodes", disable=not progress):
-        way = [classes[i] for i in rng.choice(len(classes), n_way, replace=False)]
-        s_rows = np.concatenate([rng.choice(s_idx[c], config.k_shot, replace=len(s_idx[c]) < config.k_shot)
-                                 for c in way])
-        q_rows = np.concatenate([rng.choice(q_idx[c], config.n_query, replace=len(q_idx[c]) < config.n_query)
-                                 for c in way])
-        es = head(S[s_rows]).reshape(n_way, config.k_shot, -1).mean(dim=1)
-        es = es / torch.clamp(torch.linalg.vector_norm(es, dim=-1, keepdim=True), min=1e-12)
-        logits = head(Q[q_rows]) @ es.T / config.tau
-        y = torch.arange(n_way).repeat_interleave(config.n_query)
-        loss = torch.nn.functional.cross_entropy(logits, y)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        losses[ep] = float(loss.detach())
-    head.eval()
-    return head, losses
+    return run_episodes(sf, qf, s_idx, q_idx, classes, config, prototype_loss, "protonet episodes", progress,
+                        supports_first=True)
+
+
+def prototype_loss(es, eq, n_way: int, config: EpisodeConfig):
+    """Prototypical loss of one episode: cross-entropy of softmax_c(<q, mean(S_c)/|mean(S_c)|> / tau).
+    es (n_way*k_shot, E) and eq (n_way*n_query, E) embeddings, grouped by episode class in order."""
+    import torch
+
+    protos = es.reshape(n_way, config.k_shot, -1).mean(dim=1)
+    protos = protos / torch.clamp(torch.linalg.vector_norm(protos, dim=-1, keepdim=True), min=1e-12)
+    logits = eq @ protos.T / config.tau
+    y = torch.arange(n_way).repeat_interleave(config.n_query)
+    return torch.nn.functional.cross_entropy(logits, y)
 
 
 def prototype_scores(queries: np.ndarray, pools: list[np.ndarray]) -> np.ndarray:
