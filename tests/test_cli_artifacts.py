@@ -44,3 +44,18 @@ def test_corrupted_inventory_is_refused(tmp_path, inventory, capsys):
     err = capsys.readouterr().err
     assert str(broken) in err and ("sha256" in err or "truncated" in err)
     assert not (tmp_path / "runs").exists()
+
+
+def test_sim_command_writes_the_report_keys(tmp_path, inventory):
+    import json
+
+    report = tmp_path / "report.json"
+    assert run_sim(tmp_path, "--inventory", str(inventory), "--report", str(report)) == 0
+    summary = json.loads(report.read_text())
+    for key in ("parts_total", "identified", "not_sure", "wrong", "pointing_error_mm_max", "pointing_error_mm_median",
+                "limit_violations", "cycle_time_s_median", "faults", "run_dir"):
+        assert key in summary
+    assert summary["parts_total"] == 1 and summary["identified"] == 1 and summary["limit_violations"] == 0
+    assert summary["pointing_error_mm_max"] < 3.0              # through the shipped (calibrated) hand-eye
+    run_dir = Path(summary["run_dir"])
+    assert (run_dir / "cycles.jsonl").is_file() and list((run_dir / "captures").glob("*.png"))
