@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 import socket
 
-from sim.ur_controller.net import TcpServer, iter_lines
+from sim.ur_controller.net import CoreServer, iter_lines
 from sim.ur_controller.states import ROBOT_MODE_NAMES, RUNTIME_STATE_NAMES, SAFETY_MODE_NAMES
 
 log = logging.getLogger(__name__)
@@ -23,21 +23,11 @@ ROBOT_MODEL = "UR5"
 PROGRAM_NAME = "<unnamed>"
 
 
-class DashboardServer:
+class DashboardServer(CoreServer):
     """Answers dashboard commands for `core` (a `Controller`)."""
 
     def __init__(self, core, host: str, port: int = 29999) -> None:
-        self.core = core
-        self._tcp = TcpServer(host, port, "dashboard", self._serve, core.touch)
-
-    def start(self) -> None:
-        self._tcp.start()
-
-    def stop(self) -> None:
-        self._tcp.stop()
-
-    def connection_count(self) -> int:
-        return self._tcp.connection_count()
+        super().__init__(core, host, port, "dashboard")
 
     def _serve(self, sock: socket.socket, peer: str) -> None:
         sock.sendall((WELCOME + "\n").encode())

@@ -114,6 +114,27 @@ class TcpServer:
             close_socket(sock)
 
 
+class CoreServer:
+    """Base of the controller's servers: a `TcpServer` on (host, port) that runs the subclass's
+    `_serve(sock, peer)` for each connection, with `core` (the `Controller`) told of activity."""
+
+    def __init__(self, core, host: str, port: int, name: str) -> None:
+        self.core = core
+        self._tcp = TcpServer(host, port, name, self._serve, core.touch)
+
+    def start(self) -> None:
+        self._tcp.start()
+
+    def stop(self) -> None:
+        self._tcp.stop()
+
+    def connection_count(self) -> int:
+        return self._tcp.connection_count()
+
+    def _serve(self, sock: socket.socket, peer: str) -> None:
+        raise NotImplementedError(f"{type(self).__name__} must define _serve(sock, peer)")
+
+
 def recv_exact(sock: socket.socket, n: int, alive: Callable[[], bool]) -> bytes:
     """Exactly n bytes from a socket with a timeout; raises ConnectionError on EOF or shutdown."""
     buf = bytearray()

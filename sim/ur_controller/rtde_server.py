@@ -15,7 +15,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable
 
-from sim.ur_controller.net import TcpServer, close_socket, recv_exact
+from sim.ur_controller.net import CoreServer, close_socket, recv_exact
 from sim.ur_controller.rtde_types import TYPE_WIDTH, input_types, output_types, recipe_struct
 
 log = logging.getLogger(__name__)
@@ -68,25 +68,15 @@ class _Conn:
     send_lock: threading.Lock = field(default_factory=threading.Lock)
 
 
-class RtdeServer:
+class RtdeServer(CoreServer):
     """Serves RTDE on (host, port). `core` provides `output_getter(name)`, `claim_inputs`,
     `release_inputs`, `write_inputs`, `controller_version` and `touch()` (activity)."""
 
     def __init__(self, core, host: str, port: int = 30004) -> None:
-        self.core = core
+        super().__init__(core, host, port, "rtde")
         self._conns: list[_Conn] = []
         self._lock = threading.Lock()
         self._next_id = 1
-        self._tcp = TcpServer(host, port, "rtde", self._serve, core.touch)
-
-    def start(self) -> None:
-        self._tcp.start()
-
-    def stop(self) -> None:
-        self._tcp.stop()
-
-    def connection_count(self) -> int:
-        return self._tcp.connection_count()
 
     def _drop(self, conn: _Conn, why: str) -> None:
         with self._lock:

@@ -11,25 +11,15 @@ import logging
 import re
 import socket
 
-from sim.ur_controller.net import TcpServer, iter_lines
+from sim.ur_controller.net import CoreServer, iter_lines
 
 log = logging.getLogger(__name__)
 _DEF = re.compile(r"^(def|sec)\s+([A-Za-z_]\w*)\s*\(\s*\)\s*:")
 
 
-class ScriptServer:
+class ScriptServer(CoreServer):
     def __init__(self, core, host: str, port: int = 30003) -> None:
-        self.core = core
-        self._tcp = TcpServer(host, port, "script", self._serve, core.touch)
-
-    def start(self) -> None:
-        self._tcp.start()
-
-    def stop(self) -> None:
-        self._tcp.stop()
-
-    def connection_count(self) -> int:
-        return self._tcp.connection_count()
+        super().__init__(core, host, port, "script")
 
     def _serve(self, sock: socket.socket, peer: str) -> None:
         name, lines = None, []
