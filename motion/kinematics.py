@@ -265,6 +265,16 @@ class ArmModel:
         return bool(np.linalg.norm(T_got[:3, 3] - T[:3, 3]) <= pos_tol
                     and rotation_angle_between(T_got[:3, :3], T[:3, :3]) <= rot_tol)
 
+    def ik_track(self, T_base_tcp: np.ndarray, q_seed: np.ndarray, *, tol: float = 1e-13) -> np.ndarray:
+        """IK for a TCP pose close to FK(q_seed): Newton steps from q_seed (same branch), falling
+        back to the analytic `ik_tcp` if they do not converge to `tol` (m and rad) within the
+        limits. For densely sampled paths."""
+        T = T_base_tcp @ self._tcp_inv
+        q, converged = self._newton(np.asarray(q_seed, dtype=float), T, iters=4, tol=tol)
+        if converged and np.all(q >= self.spec.q_min) and np.all(q <= self.spec.q_max):
+            return q
+        return self.ik(T, q_seed)
+
     def ik_tcp(self, T_base_tcp: np.ndarray, q_near: np.ndarray) -> np.ndarray:
         """`ik` for a TCP pose: solves for T_base_flange = T_base_tcp @ inv(T_flange_tcp)."""
         return self.ik(_checked_pose(T_base_tcp) @ self._tcp_inv, q_near)
@@ -280,17 +290,26 @@ class ArmModel:
 
     def _polish(self, q: np.ndarray, T_target: np.ndarray, iters: int = 3) -> np.ndarray:
         """Newton steps on the flange pose error (Pinocchio log6 in the local frame)."""
+        return self._newton(q, T_target, iters, 1e-14)[0]
+
+    def _newton(self, q: np.ndarray, T_target: np.ndarray, iters: int,
+                tol: float) -> tuple[np.ndarray, bool]:
+        """Up to `iters` Newton steps towards T_target (flange); (q, |log6 error| < tol)."""
         M_target = pin.SE3(T_target)
-        for _ in range(iters):
-            pin.forwardKinematics(self.model, self.data, q)
-            M = pin.updateFramePlacement(self.model, self.data, self.flange_frame_id)
-            err = pin.log6(M.actInv(M_target)).vector
-            if np.linalg.norm(err) < 1e-14:
-                break
-            J = pin.computeFrameJacobian(self.model, self.data, q, self.flange_frame_id,
-                                         pin.ReferenceFrame.LOCAL)
-            q = q + np.linalg.lstsq(J, err, rcond=1e-10)[0]
-        return q
+        model, data, fid = self.model, self.data, self.flange_frame_id
+        for _ in range(iters + 1):
+            pin.forwardKinematics(model, data, q)
+            err = pin.log6(pin.updateFramePlacement(model, data, fid).actInv(M_target)).vector
+            if math.sqrt(float(err @ err)) < tol:
+                return q, True
+            J = pin.computeFrameJacobian(model, data, q, fid, pin.ReferenceFrame.LOCAL)
+            try:
+                q = q + np.linalg.solve(J, err)
+            except np.linalg.LinAlgError:
+                q = q + np.linalg.lstsq(J, err, rcond=1e-10)[0]
+        pin.forwardKinematics(model, data, q)
+        err = pin.log6(pin.updateFramePlacement(model, data, fid).actInv(M_target)).vector
+        return q, bool(math.sqrt(float(err @ err)) < tol)
 
 
 def _checked_pose(T: np.ndarray) -> np.ndarray:
