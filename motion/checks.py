@@ -1,0 +1,254 @@
+"""Pre-motion checks: every sample of a plan against limits, the workspace box and collisions.
+
+Collision geometry (coal, through Pinocchio's GeometryModel, so one C++ call checks all pairs of a
+sample): each DH link k (origin of frame k-1 to origin of frame k) is a capsule of
+`ArmSpec.link_radius[k]`; the camera body is a box on the flange; the tool is a capsule from the
+flange to the TCP plus a sphere at the TCP. They are checked against the table (a half-space
+or a box below `table_top_z`) and configured obstacle boxes, with a clearance margin, and the
+camera/tool/wrist against the base column, upper arm and forearm. We use coal rather than a
+home-made capsule model because it gives exact capsule-box and box-box distances at ~1 us a
+pair, and it ships with `pin`.
+
+What is not modelled: the real UR's lateral link offsets (the capsules follow the DH polyline),
+link-link self-collision between neighbouring links. Frames: base (m).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import coal
+import numpy as np
+import pinocchio as pin
+
+from motion.arm_spec import N_JOINTS
+from motion.errors import PlanRejected
+from motion.kinematics import ArmModel
+from motion.trajectory import JointLimits, Plan
+from motion.transforms import make_T, rot_x
+
+_LIMIT_TOL = 1e-6  # relative slack for float round-off on velocity/acceleration limits
+_POS_TOL = 1e-9    # rad
+
+
+@dataclass(frozen=True)
+class Box:
+    """A box: centre pose T_base_box (4x4, axes = box axes) and full edge lengths `size` (3,) m."""
+
+    T_base_box: np.ndarray
+    size: tuple[float, float, float]
+    name: str = "obstacle"
+
+
+@dataclass(frozen=True)
+class CameraBody:
+    """The camera's body as a box rigidly on the flange: pose T_flange_cambody, full size (m).
+
+    Default: a RealSense D455 (0.124 x 0.029 x 0.026 m: width, depth, height), its box y (depth)
+    axis along the flange z (the camera looks along the tool), 0.075 m off-axis along flange +y
+    and 0.025 m in front of the flange face.
+    """
+
+    T_flange_cambody: np.ndarray = field(
+        default_factory=lambda: make_T(rot_x(np.pi / 2), [0.0, 0.075, 0.025]))
+    size: tuple[float, float, float] = (0.124, 0.029, 0.026)
+
+
+@dataclass(frozen=True)
+class CellGeometry:
+    """What the checks know of the cell; base frame, metres.
+
+    `workspace_min`/`workspace_max` bound the TCP; the table's top face is the plane
+    z = `table_top_z` (a half-space, or a box of `table_size_xy` centred under the base);
+    `clearance_m` is the minimum distance every body must keep from the table, obstacles and
+    (for camera/tool/wrist) the arm's base column, upper arm and forearm.
+    """
+
+    workspace_min: tuple[float, float, float] = (-0.85, -0.85, 0.0)
+    workspace_max: tuple[float, float, float] = (0.85, 0.85, 1.0)
+    table_top_z: float = 0.0
+    table_size_xy: tuple[float, float] | None = None
+    obstacles: tuple[Box, ...] = ()
+    camera: CameraBody | None = field(default_factory=CameraBody)
+    tool_radius: float = 0.01
+    clearance_m: float = 0.005
+
+    def __post_init__(self) -> None:
+        lo, hi = np.asarray(self.workspace_min, float), np.asarray(self.workspace_max, float)
+        if lo.shape != (3,) or hi.shape != (3,) or np.any(lo >= hi):
+            raise ValueError(f"workspace box must have min < max per axis (m), got {lo} .. {hi}")
+        if not self.clearance_m >= 0.0:
+            raise ValueError(f"clearance_m must be >= 0 m, got {self.clearance_m!r}")
+        if not self.tool_radius > 0.0:
+            raise ValueError(f"tool_radius must be > 0 m, got {self.tool_radius!r}")
+
+
+@dataclass(frozen=True)
+class CheckReport:
+    """Outcome of a passed check: samples checked and the largest fraction of each limit used."""
+
+    samples: int
+    max_velocity_fraction: float
+    max_acceleration_fraction: float
+
+
+def _segment_placement(p_a: np.ndarray, p_b: np.ndarray) -> pin.SE3:
+    """SE3 whose origin is the midpoint of a-b and whose z axis points from a to b."""
+    axis = p_b - p_a
+    length = np.linalg.norm(axis)
+    z = axis / length if length > 1e-12 else np.array([0.0, 0.0, 1.0])
+    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = np.cross(helper, z)
+    x /= np.linalg.norm(x)
+    R = np.column_stack([x, np.cross(z, x), z])
+    return pin.SE3(R, 0.5 * (p_a + p_b))
+
+
+class PlanChecker:
+    """Checks plans for one arm model (with its TCP) in one cell geometry."""
+
+    ARM_LINKS = ("base_column", "upper_arm", "forearm", "wrist1", "wrist2", "wrist3")
+
+    def __init__(self, model: ArmModel, cell: CellGeometry | None = None,
+                 limits: JointLimits | None = None) -> None:
+        self.model = model
+        self.cell = cell if cell is not None else CellGeometry()
+        self.limits = limits if limits is not None else JointLimits.from_spec(model.spec)
+        self._build_geometry()
+
+    # -- geometry --------------------------------------------------------------------------
+    def _build_geometry(self) -> None:
+        spec, cell = self.model.spec, self.cell
+        gm = pin.GeometryModel()
+        arm = []
+        for k in range(N_JOINTS):
+            end = np.array([spec.a[k], 0.0, spec.d[k]])  # origin of DH frame k+1 in joint k+1's frame
+            shape = coal.Capsule(float(spec.link_radius[k]), float(np.linalg.norm(end)))
+            arm.append(gm.addGeometryObject(pin.GeometryObject(
+                self.ARM_LINKS[k], k + 1, _segment_placement(np.zeros(3), end), shape)))
+        M_j6_flange = pin.SE3(spec.fixed_link_transform(N_JOINTS - 1))
+        tool = []
+        p_tcp = self.model.tcp[:3, 3]
+        if np.linalg.norm(p_tcp) > 1e-9:
+            shape = coal.Capsule(cell.tool_radius, float(np.linalg.norm(p_tcp)))
+            tool.append(gm.addGeometryObject(pin.GeometryObject(
+                "tool", N_JOINTS, M_j6_flange * _segment_placement(np.zeros(3), p_tcp), shape)))
+        tool.append(gm.addGeometryObject(pin.GeometryObject(
+            "tcp", N_JOINTS, M_j6_flange * pin.SE3(np.eye(3), p_tcp), coal.Sphere(cell.tool_radius))))
+        cam = []
+        if cell.camera is not None:
+            cam.append(gm.addGeometryObject(pin.GeometryObject(
+                "camera", N_JOINTS, M_j6_flange * pin.SE3(cell.camera.T_flange_cambody),
+                coal.Box(*map(float, cell.camera.size)))))
+        if cell.table_size_xy is None:
+            table_shape, table_pose = coal.Halfspace(np.array([0.0, 0.0, 1.0]), cell.table_top_z), \
+                pin.SE3.Identity()
+        else:
+            sx, sy = cell.table_size_xy
+            table_shape = coal.Box(float(sx), float(sy), 0.1)
+            table_pose = pin.SE3(np.eye(3), np.array([0.0, 0.0, cell.table_top_z - 0.05]))
+        table = gm.addGeometryObject(pin.GeometryObject("table", 0, table_pose, table_shape))
+        obstacles = [gm.addGeometryObject(pin.GeometryObject(
+            ob.name, 0, pin.SE3(np.asarray(ob.T_base_box, float)), coal.Box(*map(float, ob.size))))
+            for ob in cell.obstacles]
+        movers = arm + tool + cam
+        # The base column stands on the table; every other body keeps clear of it.
+        for g in movers[1:]:
+            gm.addCollisionPair(pin.CollisionPair(g, table))
+        for ob in obstacles:
+            for g in movers:
+                gm.addCollisionPair(pin.CollisionPair(g, ob))
+        # Self-collision: camera, tool and the outer wrist against the big proximal links.
+        for g in cam + tool + arm[4:]:
+            for proximal in arm[:3] if g not in arm else arm[:2]:
+                gm.addCollisionPair(pin.CollisionPair(g, proximal))
+        self.geometry_model = gm
+        self.geometry_data = pin.GeometryData(gm)
+        for req in self.geometry_data.collisionRequests:
+            req.security_margin = cell.clearance_m
+        self._data = self.model.model.createData()
+
+    def collisions(self, q: np.ndarray) -> list[tuple[str, str, float]]:
+        """(body, other, distance m) for every pair closer than the clearance at q (6,) rad."""
+        m, d, gm, gd = self.model.model, self._data, self.geometry_model, self.geometry_data
+        if not pin.computeCollisions(m, d, gm, gd, np.asarray(q, float), False):
+            return []
+        out = []
+        for k, res in enumerate(gd.collisionResults):
+            if res.isCollision():
+                pair = gm.collisionPairs[k]
+                dist = pin.computeDistance(gm, gd, k).min_distance
+                out.append((gm.geometryObjects[pair.first].name,
+                            gm.geometryObjects[pair.second].name, float(dist)))
+        return out
+
+    # -- the check -------------------------------------------------------------------------
+    def check(self, plan: Plan) -> CheckReport:
+        """Check every sample of `plan`; raise PlanRejected at the earliest failing sample.
+
+        Checks: uniform time step, joint position, velocity and acceleration limits (the arrays
+        and the velocity implied by successive positions), TCP inside the workspace box,
+        collisions with the clearance margin.
+        """
+        lim, t, q = self.limits, plan.t, plan.q
+        if len(plan) > 1 and np.abs(np.diff(t) - plan.dt).max() > 1e-9:
+            raise PlanRejected("sampling", f"samples are not spaced by the control period {plan.dt} s")
+        first = _first_limit_violation(plan, lim)
+        ws = self._first_workspace_violation(q)
+        if ws is not None and (first is None or ws[0] < first[0]):
+            first = ws
+        stop = first[0] if first is not None else len(plan)
+        for k in range(stop):
+            hits = self.collisions(q[k])
+            if hits:
+                body, other, dist = min(hits, key=lambda h: h[2])
+                raise PlanRejected("collision", f"{body} is {dist * 1e3:.1f} mm from {other} "
+                                   f"(clearance {self.cell.clearance_m * 1e3:.1f} mm)",
+                                   time_s=float(t[k]), link=body,
+                                   segment=plan.segment_at(k).label)
+        if first is not None:
+            k, joint, link, reason, detail = first
+            raise PlanRejected(reason, detail, time_s=float(t[k]), joint=joint, link=link,
+                               segment=plan.segment_at(k).label)
+        return CheckReport(len(plan), float(np.max(np.abs(plan.qd) / lim.qd_max)),
+                           float(np.max(np.abs(plan.qdd) / lim.qdd_max)))
+
+    def _first_workspace_violation(self, q: np.ndarray):
+        lo = np.asarray(self.cell.workspace_min, float)
+        hi = np.asarray(self.cell.workspace_max, float)
+        for k in range(len(q)):
+            p = self.model.fk_tcp(q[k])[:3, 3]
+            out = (p < lo) | (p > hi)
+            if out.any():
+                axis = int(np.argmax(out))
+                return (k, None, "tcp", "workspace",
+                        f"TCP {'xyz'[axis]} = {p[axis]:.4f} m is outside the workspace box "
+                        f"[{lo[axis]:.3f}, {hi[axis]:.3f}] m")
+        return None
+
+
+def _first_limit_violation(plan: Plan, lim: JointLimits):
+    """(sample, joint 1-based, None, reason, detail) of the earliest limit violation, or None."""
+    q, qd, qdd = plan.q, plan.qd, plan.qdd
+    step_v = np.zeros_like(q)
+    if len(q) > 1:
+        step_v[1:] = np.abs(np.diff(q, axis=0)) / plan.dt
+    tests = (
+        ("joint position", (q < lim.q_min - _POS_TOL) | (q > lim.q_max + _POS_TOL), q,
+         lambda j: f"[{lim.q_min[j]:.4f}, {lim.q_max[j]:.4f}] rad"),
+        ("joint velocity", np.abs(qd) > lim.qd_max * (1 + _LIMIT_TOL), qd,
+         lambda j: f"+-{lim.qd_max[j]:.4f} rad/s"),
+        ("joint velocity", step_v > lim.qd_max * (1 + _LIMIT_TOL), step_v,
+         lambda j: f"+-{lim.qd_max[j]:.4f} rad/s (from successive positions)"),
+        ("joint acceleration", np.abs(qdd) > lim.qdd_max * (1 + _LIMIT_TOL), qdd,
+         lambda j: f"+-{lim.qdd_max[j]:.4f} rad/s^2"),
+    )
+    first = None
+    for reason, bad, values, bound in tests:
+        nonfinite = ~np.isfinite(values)
+        bad = bad | nonfinite
+        if bad.any():
+            k, j = (int(i) for i in np.argwhere(bad)[0])
+            if first is None or k < first[0]:
+                first = (k, j + 1, None, reason,
+                         f"q{j + 1} value {values[k, j]:.4f} is outside {bound(j)}")
+    return first
