@@ -69,7 +69,11 @@ class ArmModel:
         self.model = self._build_model(spec)
         self.data = self.model.createData()
         self.flange_frame_id = self.model.getFrameId("flange")
-        self._inv_fixed = [inv_T(spec.fixed_link_transform(i)) for i in range(N_JOINTS)]
+        nominal = _closed_form_links(spec)
+        self._inv_fixed = [inv_T(f) for f in nominal]
+        # A calibrated row (theta offsets, perturbed alpha) needs Newton steps after the closed form.
+        self._calibrated = any(np.abs(spec.fixed_link_transform(i) - nominal[i]).max() > 1e-12
+                               for i in range(N_JOINTS))
         self.tcp = np.eye(4) if T_flange_tcp is None else T_flange_tcp
 
     @classmethod
@@ -176,7 +180,16 @@ class ArmModel:
         Limits are not applied. At a wrist singularity (|sin q5| < `wrist_singularity_tol`) q6
         is free; it is set to `q6_hint` and the branch is flagged `singular`.
         """
-        return self._ik_branches(_checked_pose(T_base_flange), q6_hint)
+        T = _checked_pose(T_base_flange)
+        branches = self._ik_branches(T, q6_hint)
+        if not self._calibrated:
+            return branches
+        out = []
+        for b in branches:
+            q, ok = self._newton(b.q, T, iters=6, tol=1e-12)
+            if ok:
+                out.append(IKSolution(q=_wrap(q), singular=b.singular))
+        return out
 
     def _ik_branches(self, T: np.ndarray, q6_hint: float) -> list[IKSolution]:
         s = self.spec
@@ -201,7 +214,7 @@ class ArmModel:
                 s5 = math.sin(q5)
                 singular = abs(s5) < self.wrist_singularity_tol
                 if singular:
-                    q6 = q6_hint
+                    q6 = q6_hint + float(s.theta_offset[5])
                 else:
                     q6 = math.atan2((-R[0, 1] * s1 + R[1, 1] * c1) / s5,
                                     (R[0, 0] * s1 - R[1, 0] * c1) / s5)
@@ -214,7 +227,8 @@ class ArmModel:
                 phi = math.atan2(T14[1, 0], T14[0, 0])
                 for q3 in (a3_ang, -a3_ang):
                     q2 = math.atan2(py, px) - math.atan2(a3 * math.sin(q3), a2 + a3 * math.cos(q3))
-                    q = _wrap(np.array([q1, q2, q3, phi - q2 - q3, q5, q6]))
+                    # Joint values are DH angles minus the (calibration) theta offsets.
+                    q = _wrap(np.array([q1, q2, q3, phi - q2 - q3, q5, q6]) - s.theta_offset)
                     out.append(IKSolution(q=q, singular=singular))
         return out
 
@@ -250,7 +264,7 @@ class ArmModel:
                 break
             q = Q[i]
             if not self._reaches(q, T, 1e-11, 1e-11):
-                q = self._polish(q, T)
+                q = self._polish(q, T, iters=6 if self._calibrated else 3)
             if self.spec.within_limits(q) and self._reaches(q, T, pos_tol, rot_tol):
                 return q
         if np.any(in_limits & singular):
@@ -310,6 +324,27 @@ class ArmModel:
         pin.forwardKinematics(model, data, q)
         err = pin.log6(pin.updateFramePlacement(model, data, fid).actInv(M_target)).vector
         return q, bool(math.sqrt(float(err @ err)) < tol)
+
+
+def _closed_form_links(spec: ArmSpec) -> list[np.ndarray]:
+    """Constant link parts Tz(d) Tx(a) Rx(alpha) of the UR structure the closed form assumes:
+    alpha snapped to (90, 0, 0, 90, -90, 0) deg, a1 = a4 = a5 = a6 = d2 = d3 = 0, no theta
+    offsets. A calibrated row differs by fractions of a millimetre/milliradian; Newton steps
+    on the exact model absorb that. Raises ValueError for a non-UR structure."""
+    snapped = np.round(spec.alpha / (np.pi / 2)) * (np.pi / 2)
+    if (not np.allclose(snapped, np.radians([90, 0, 0, 90, -90, 0]))
+            or np.abs(spec.alpha - snapped).max() > 0.01
+            or np.abs(spec.a[[0, 3, 4, 5]]).max() > 0.01 or np.abs(spec.d[[1, 2]]).max() > 0.01):
+        raise ValueError(f"arm {spec.name!r} does not have the UR DH structure the closed-form IK "
+                         "needs (alpha = 90, 0, 0, 90, -90, 0 deg; a1 = a4..a6 = d2 = d3 = 0)")
+    d = np.where(np.isin(np.arange(N_JOINTS), [1, 2]), 0.0, spec.d)
+    a = np.where(np.isin(np.arange(N_JOINTS), [0, 3, 4, 5]), 0.0, spec.a)
+    links = []
+    for i in range(N_JOINTS):
+        ca, sa = np.cos(snapped[i]), np.sin(snapped[i])
+        links.append(np.array([[1.0, 0.0, 0.0, a[i]], [0.0, ca, -sa, 0.0], [0.0, sa, ca, d[i]],
+                               [0.0, 0.0, 0.0, 1.0]]))
+    return links
 
 
 def _checked_pose(T: np.ndarray) -> np.ndarray:

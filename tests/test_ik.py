@@ -117,3 +117,35 @@ def test_ik_refuses_malformed_poses():
     with pytest.raises(ValueError, match="orthonormal"):
         model.ik(make_T(rot_y(0.2) * 1.1, [0.4, 0.1, 0.3]), np.zeros(6))
 
+
+
+def test_ik_on_a_factory_calibrated_row():
+    """A real robot's row is off the published one by ~0.4 mm / 0.4 mrad (theta offsets too);
+    the closed form runs on the nominal structure and Newton steps land on the exact model."""
+    nominal = ArmModel.from_name("ur5e").spec
+    rng = np.random.default_rng(8)
+    spec = dataclasses.replace(
+        nominal,
+        d=nominal.d + np.where(nominal.d != 0, rng.normal(0, 4e-4, 6), 0.0),
+        a=nominal.a + np.where(nominal.a != 0, rng.normal(0, 4e-4, 6), 0.0),
+        alpha=nominal.alpha + rng.normal(0, 4e-4, 6),
+        theta_offset=rng.normal(0, 4e-4, 6))
+    model = ArmModel(spec)
+    qs, poses = _reachable_poses(model, rng, 300)
+    solved = 0
+    for q, T in zip(qs, poses):
+        try:
+            q_sol = model.ik(T, q + 0.01)
+        except Unreachable:
+            continue
+        np.testing.assert_allclose(model.fk(q_sol), T, atol=1e-9)
+        np.testing.assert_allclose(q_sol, q, atol=1e-6)  # the branch near q_near
+        solved += 1
+    assert solved >= 0.99 * len(qs)
+
+
+def test_non_ur_structure_is_refused():
+    spec = dataclasses.replace(ArmModel.from_name("ur5e").spec,
+                               alpha=np.radians([90.0, 0, 90, 90, -90, 0]))
+    with pytest.raises(ValueError, match="UR DH structure"):
+        ArmModel(spec)
