@@ -27,10 +27,11 @@ class ArmState(enum.Enum):
 
 @dataclass(frozen=True)
 class ArmStatus:
-    """State plus a human-readable fault text ('' when none)."""
+    """State plus a human-readable fault text ('' when none) and the speed scaling in force."""
 
     state: ArmState
     fault: str = ""
+    speed_scaling: float = 1.0  # the controller's speed slider x safety scaling, 0..1
 
     @property
     def ok(self) -> bool:

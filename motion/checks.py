@@ -190,8 +190,7 @@ class PlanChecker:
         collisions with the clearance margin.
         """
         lim, t, q = self.limits, plan.t, plan.q
-        if len(plan) > 1 and np.abs(np.diff(t) - plan.dt).max() > 1e-9:
-            raise PlanRejected("sampling", f"samples are not spaced by the control period {plan.dt} s")
+        _check_sampling(plan)
         first = _first_limit_violation(plan, lim)
         ws = self._first_workspace_violation(q)
         if ws is not None and (first is None or ws[0] < first[0]):
@@ -224,6 +223,22 @@ class PlanChecker:
                         f"TCP {'xyz'[axis]} = {p[axis]:.4f} m is outside the workspace box "
                         f"[{lo[axis]:.3f}, {hi[axis]:.3f}] m")
         return None
+
+
+def check_limits(plan: Plan, limits: JointLimits) -> None:
+    """The limit part of `PlanChecker.check` (no geometry): uniform sampling, joint position,
+    velocity (arrays and successive positions) and acceleration; raises PlanRejected."""
+    _check_sampling(plan)
+    first = _first_limit_violation(plan, limits)
+    if first is not None:
+        k, joint, link, reason, detail = first
+        raise PlanRejected(reason, detail, time_s=float(plan.t[k]), joint=joint, link=link,
+                           segment=plan.segment_at(k).label)
+
+
+def _check_sampling(plan: Plan) -> None:
+    if len(plan) > 1 and np.abs(np.diff(plan.t) - plan.dt).max() > 1e-9:
+        raise PlanRejected("sampling", f"samples are not spaced by the control period {plan.dt} s")
 
 
 def _first_limit_violation(plan: Plan, lim: JointLimits):

@@ -1,0 +1,344 @@
+"""UrRtdeArm without a controller: validation, refusal before streaming, timeouts, lazy import,
+connection failure, and the stream/stop logic against a recording stand-in of ur-rtde."""
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from motion import ArmModel
+from motion.arm import (Arm, ArmDisconnected, ArmFault, ArmState, EmergencyStop, ExecutionTimeout,
+                        ProtectiveStop)
+from motion.checks import PlanChecker
+from motion.trajectory import PoseGoal, TrajectoryPlanner
+from motion.transforms import make_T, pose_vector_from_T, rot_x
+from motion import ur_rtde_arm
+from motion.ur_rtde_arm import UrRtdeArm, UrRtdeBackend, _Worker, probe_rtde
+
+MODEL = ArmModel.from_name("ur5e", T_flange_tcp=make_T(p=[0.0, 0.0, 0.05]))
+PLANNER = TrajectoryPlanner(MODEL)
+Q_HOME = np.array([0.0, -1.571, 1.571, -1.571, -1.571, 0.0])
+
+
+class FakeUR:
+    """A perfectly tracking stand-in for one controller: records every call."""
+
+    def __init__(self):
+        self.q = Q_HOME.copy()
+        self.calls = []
+        self.servoj = []
+        self.connected = True
+        self.protective_after = None   # servoJ count after which a protective stop appears
+        self.protective = False
+        self.estop = False
+        self.safety_mode = 1
+        self.scaling = 1.0
+        self.servoj_hang_s = 0.0
+
+
+class FakeReceive:
+    def __init__(self, ur):
+        self.ur = ur
+
+    def isConnected(self): return self.ur.connected
+    def reconnect(self): self.ur.connected = True; return True
+    def disconnect(self): self.ur.calls.append("receive.disconnect")
+    def getActualQ(self): return list(self.ur.q)
+    def getActualQd(self): return [0.0] * 6
+    def getActualTCPPose(self): return list(pose_vector_from_T(MODEL.fk_tcp(self.ur.q)))
+    def getSpeedScalingCombined(self): return self.ur.scaling
+    def getSafetyMode(self): return 3 if self.ur.protective else (7 if self.ur.estop else self.ur.safety_mode)
+    def isProtectiveStopped(self): return self.ur.protective
+    def isEmergencyStopped(self): return self.ur.estop
+
+
+class FakeControl:
+    def __init__(self, ur):
+        self.ur = ur
+
+    def isConnected(self): return self.ur.connected
+    def reconnect(self): return True
+    def disconnect(self): self.ur.calls.append("control.disconnect")
+    def setTcp(self, pose): self.ur.calls.append(("setTcp", list(pose))); return True
+    def initPeriod(self): return time.perf_counter()
+    def waitPeriod(self, t0): pass
+
+    def servoJ(self, q, speed, acc, t, lookahead, gain):
+        if self.ur.servoj_hang_s:
+            time.sleep(self.ur.servoj_hang_s)
+        self.ur.servoj.append(np.array(q))
+        self.ur.q = np.array(q)
+        if self.ur.protective_after is not None and len(self.ur.servoj) >= self.ur.protective_after:
+            self.ur.protective = True
+        return True
+
+    def servoStop(self, a=10.0): self.ur.calls.append("servoStop"); return True
+    def stopScript(self): self.ur.calls.append("stopScript")
+    def reuploadScript(self): self.ur.calls.append("reuploadScript"); return True
+    def stopJ(self, a=2.0, asynchronous=False): self.ur.calls.append("stopJ")
+
+    def moveJ(self, q, speed=1.05, acceleration=1.4, asynchronous=False):
+        self.ur.calls.append(("moveJ", speed, acceleration, asynchronous))
+        self.ur.q = np.array(q)
+        return True
+
+
+class FakeDashboard:
+    def __init__(self, ur): self.ur = ur
+    def connect(self): pass
+    def disconnect(self): pass
+    def closeSafetyPopup(self): pass
+    def unlockProtectiveStop(self): self.ur.protective = False; self.ur.calls.append("unlock")
+
+
+class FakeBackend(UrRtdeBackend):
+    def __init__(self, ur):
+        object.__setattr__(self, "ur", ur)
+
+    def probe(self, host, timeout_s): pass
+    def receive(self, host, frequency): return FakeReceive(self.ur)
+    def control(self, host, frequency, flags): return FakeControl(self.ur)
+    def dashboard(self, host): return FakeDashboard(self.ur)
+
+
+@pytest.fixture
+def fake():
+    ur = FakeUR()
+    arm = UrRtdeArm("192.0.2.10", MODEL, checker=PlanChecker(MODEL), backend=FakeBackend(ur),
+                    call_timeout_s=0.5, retry_delay_s=0.01)
+    arm.connect()
+    yield arm, ur
+    arm.close()
+
+
+def plan_to(p, q0=Q_HOME):
+    return PLANNER.plan(q0, [PoseGoal(make_T(rot_x(np.pi), p), "goal")])
+
+
+def test_is_an_arm_and_sets_the_tcp_on_connect(fake):
+    arm, ur = fake
+    assert isinstance(arm, Arm)
+    assert ("setTcp", list(pose_vector_from_T(MODEL.tcp))) in ur.calls
+    np.testing.assert_allclose(arm.tcp_pose(), MODEL.fk_tcp(Q_HOME), atol=1e-12)
+    np.testing.assert_allclose(arm.flange_pose(), MODEL.fk(Q_HOME), atol=1e-12)
+    assert arm.status().state is ArmState.OK
+
+
+def test_execute_streams_every_setpoint_then_servo_stops(fake):
+    arm, ur = fake
+    plan = plan_to([0.4, 0.1, 0.3])
+    report = arm.execute(plan)
+    streamed = np.array(ur.servoj)
+    # At full speed scaling the stream is the plan's samples after the start, one per period.
+    assert report.samples == len(streamed) == len(plan) - 1
+    np.testing.assert_allclose(streamed, plan.q[1:], atol=1e-9)
+    assert np.all(np.abs(np.diff(streamed, axis=0)) <= MODEL.spec.qd_max * arm.control_period_s * (1 + 1e-6))
+    assert ur.calls.count("servoStop") == 1
+    assert report.final_error_rad < 1e-9
+
+
+def test_speed_slider_slows_the_stream_along_the_path(fake):
+    arm, ur = fake
+    ur.scaling = 0.5
+    plan = plan_to([0.4, 0.1, 0.3])
+    arm.execute(plan)
+    streamed = np.array(ur.servoj)
+    assert len(streamed) == pytest.approx(2 * (len(plan) - 1), abs=2)
+    step = np.abs(np.diff(streamed, axis=0)) / arm.control_period_s
+    assert np.all(step <= 0.5 * MODEL.spec.qd_max * (1 + 1e-6))
+    np.testing.assert_allclose(streamed[-1], plan.q[-1], atol=1e-12)
+
+
+def test_refused_plans_send_nothing(fake):
+    arm, ur = fake
+    with pytest.raises(ArmFault, match="nothing was sent") as err:
+        arm.execute(plan_to([0.45, 0.1, -0.05]))          # below the table
+    assert "collision" in str(err.value)
+    cb3 = TrajectoryPlanner(MODEL, dt=0.008).joint(Q_HOME, Q_HOME + 0.1)
+    with pytest.raises(ArmFault, match="0.008"):
+        arm.execute(cb3)                                    # wrong control period
+    with pytest.raises(ArmFault, match="re-plan"):
+        arm.execute(PLANNER.joint(Q_HOME + 0.2, Q_HOME))    # does not start at the arm's q
+    assert ur.servoj == []
+
+
+def test_protective_stop_mid_plan_latches_until_unlocked(fake):
+    arm, ur = fake
+    ur.protective_after = 100
+    plan = plan_to([0.4, 0.1, 0.3])
+    with pytest.raises(ProtectiveStop, match="unlock_protective_stop"):
+        arm.execute(plan)
+    assert len(ur.servoj) == 100 and "servoStop" in ur.calls
+    assert arm.status().state is ArmState.PROTECTIVE_STOP
+    ur.protective = False  # the cause is cleared on the pendant, but the latch holds
+    assert arm.status().state is ArmState.PROTECTIVE_STOP
+    with pytest.raises(ProtectiveStop, match="latched"):
+        arm.execute(PLANNER.joint(ur.q, Q_HOME))
+    assert len(ur.servoj) == 100
+    ur.protective = True
+    arm.unlock_protective_stop()
+    assert "unlock" in ur.calls and "reuploadScript" in ur.calls
+    assert arm.status().state is ArmState.OK
+    ur.protective_after = None
+    arm.execute(PLANNER.joint(ur.q, Q_HOME))
+    np.testing.assert_allclose(ur.q, Q_HOME, atol=1e-12)
+
+
+def test_emergency_stop_is_reported(fake):
+    arm, ur = fake
+    ur.estop = True
+    assert arm.status().state is ArmState.EMERGENCY_STOP
+    with pytest.raises(EmergencyStop):
+        arm.execute(PLANNER.joint(Q_HOME, Q_HOME + 0.1))
+    assert ur.servoj == []
+
+
+def test_stop_decelerates_along_the_path(fake):
+    arm, ur = fake
+    plan = PLANNER.joint(Q_HOME, Q_HOME + np.array([4.0, 0, 0, 0, 0, 0]))
+    # Stop from another thread once the arm is under way.
+    def stopper():
+        while len(ur.servoj) < 200:
+            time.sleep(0.001)
+        arm.stop()
+    threading.Thread(target=stopper, daemon=True).start()
+    with pytest.raises(ArmFault, match="stopped on request"):
+        arm.execute(plan)
+    streamed = np.array(ur.servoj)
+    assert streamed[-1, 0] < plan.q[-1, 0] - 0.5   # stopped well short of the goal
+    v = np.abs(np.diff(streamed[:, 0])) / arm.control_period_s
+    assert v[-1] < 0.02 * v.max()   # came to rest, not a jump
+    assert np.all(np.diff(v[-50:]) <= 1e-12)  # slowing down steadily
+    assert "servoStop" in ur.calls
+
+
+def test_hung_servoj_hits_our_deadline_and_still_servo_stops(fake):
+    arm, ur = fake
+    ur.servoj_hang_s = 2.0
+    t0 = time.monotonic()
+    with pytest.raises(ExecutionTimeout, match="servoJ"):
+        arm.execute(PLANNER.joint(Q_HOME, Q_HOME + 0.1))
+    assert time.monotonic() - t0 < 1.5
+    assert "servoStop" in ur.calls
+
+
+def test_move_to_validates_then_uses_moveJ_with_keywords(fake):
+    arm, ur = fake
+    bad = Q_HOME.copy()
+    bad[2] = 3.3
+    with pytest.raises(ArmFault, match="outside the joint limits"):
+        arm.move_to(bad)
+    with pytest.raises(ValueError, match="speed_fraction"):
+        arm.move_to(Q_HOME, 0.0)
+    assert not any(isinstance(c, tuple) and c[0] == "moveJ" for c in ur.calls)
+    report = arm.move_to(Q_HOME + 0.1, 0.2)
+    call = next(c for c in ur.calls if isinstance(c, tuple) and c[0] == "moveJ")
+    assert call[1] == pytest.approx(0.2 * np.pi) and call[3] is True
+    assert report.final_error_rad < 1e-3
+
+
+def test_worker_deadline():
+    t0 = time.monotonic()
+    with pytest.raises(ExecutionTimeout, match="sleep"):
+        _Worker().call(time.sleep, 3.0, timeout_s=0.2, what="sleep")
+    assert time.monotonic() - t0 < 0.6
+    with pytest.raises(ZeroDivisionError):
+        _Worker().call(lambda: 1 / 0, timeout_s=1.0, what="div")
+
+
+def test_argument_validation():
+    with pytest.raises(ValueError, match="series"):
+        UrRtdeArm("h", MODEL, series="cb2")
+    with pytest.raises(ValueError, match="lookahead"):
+        UrRtdeArm("h", MODEL, lookahead_time_s=0.5)
+    with pytest.raises(ValueError, match="gain"):
+        UrRtdeArm("h", MODEL, gain=50.0)
+    with pytest.raises(ValueError, match="connect_attempts"):
+        UrRtdeArm("h", MODEL, connect_attempts=0)
+    with pytest.raises(ArmDisconnected, match="connect"):
+        UrRtdeArm("h", MODEL).q()
+    assert UrRtdeArm("h", MODEL, series="cb3").control_period_s == 0.008
+
+
+def test_constructors_get_frequency_and_flags_as_keywords(monkeypatch):
+    seen = {}
+
+    class Control:
+        FLAG_UPLOAD_SCRIPT = 1
+
+        def __init__(self, *args, **kwargs):
+            seen["control"] = (args, kwargs)
+
+    class Receive:
+        def __init__(self, *args, **kwargs):
+            seen["receive"] = (args, kwargs)
+
+    mods = (type("m", (), {"RTDEControlInterface": Control}),
+            type("m", (), {"RTDEReceiveInterface": Receive}))
+    monkeypatch.setattr(ur_rtde_arm, "_import_ur_rtde", lambda: mods)
+    UrRtdeBackend().control("10.0.0.2", 500.0, None)
+    UrRtdeBackend().receive("10.0.0.2", 500.0)
+    assert seen["control"] == (("10.0.0.2",), {"frequency": 500.0, "flags": 1})
+    assert seen["receive"] == (("10.0.0.2",), {"frequency": 500.0})
+
+
+def test_lazy_import_and_its_error(monkeypatch):
+    out = subprocess.run([sys.executable, "-c", "import motion.ur_rtde_arm, sys; "
+                          "print('rtde_control' in sys.modules, 'rtde_receive' in sys.modules)"],
+                         capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["False", "False"]
+    monkeypatch.setitem(sys.modules, "rtde_control", None)
+    with pytest.raises(ImportError, match="pip install ur-rtde"):
+        ur_rtde_arm._import_ur_rtde()
+
+
+def _free_loopback():
+    """A loopback address with nothing on the RTDE port (127.0.0.1 unless a controller runs)."""
+    for host in ("127.0.0.1", "127.0.0.87", "127.0.0.88"):
+        with socket.socket() as s:
+            s.settimeout(0.2)
+            if s.connect_ex((host, ur_rtde_arm.RTDE_PORT)) != 0:
+                return host
+    pytest.skip("every probed loopback address has an RTDE listener")
+
+
+def test_connecting_to_nothing_fails_fast_with_causes():
+    host = _free_loopback()
+    arm = UrRtdeArm(host, MODEL, connect_attempts=2, retry_delay_s=0.1, connect_timeout_s=2.0)
+    t0 = time.monotonic()
+    with pytest.raises(ArmDisconnected) as err:
+        arm.connect()
+    assert time.monotonic() - t0 < 3.0
+    msg = str(err.value)
+    assert "2 attempt" in msg and "remote control" in msg and "IP" in msg and host in msg
+    assert arm.status().state is ArmState.DISCONNECTED
+
+
+@pytest.mark.parametrize("reply", [None, b"HTTP/1.1 400 Bad Request\r\n\r\n"])
+def test_probe_refuses_silent_or_foreign_listeners(reply):
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen(1)
+    port = server.getsockname()[1]
+    conns = []
+
+    def serve():
+        c, _ = server.accept()
+        conns.append(c)
+        if reply:
+            c.recv(16)
+            c.sendall(reply)
+
+    threading.Thread(target=serve, daemon=True).start()
+    t0 = time.monotonic()
+    try:
+        with pytest.raises(ArmDisconnected, match="RTDE"):
+            probe_rtde("127.0.0.1", port, timeout_s=0.5)
+        assert time.monotonic() - t0 < 1.5
+    finally:
+        for c in conns:
+            c.close()
+        server.close()
