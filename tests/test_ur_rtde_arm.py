@@ -12,7 +12,7 @@ import pytest
 from motion import ArmModel
 from motion.arm import (Arm, ArmDisconnected, ArmFault, ArmState, EmergencyStop, ExecutionTimeout,
                         ProtectiveStop)
-from motion.checks import PlanChecker
+from motion.checks import CellGeometry, PlanChecker
 from motion.trajectory import PoseGoal, TrajectoryPlanner
 from motion.transforms import make_T, pose_vector_from_T, rot_x
 from motion import ur_rtde_arm
@@ -157,6 +157,19 @@ def test_refused_plans_send_nothing(fake):
     with pytest.raises(ArmFault, match="nothing was sent") as err:
         arm.execute(plan_to([0.45, 0.1, -0.05]))          # below the table
     assert "collision" in str(err.value)
+    # A flange-TCP arm: the camera body, then a workspace box capped at z = 0.55 m.
+    bare = ArmModel.from_name("ur5e")
+    planner0 = TrajectoryPlanner(bare)
+    down = rot_x(np.pi)
+    arm0 = UrRtdeArm("192.0.2.10", bare, checker=PlanChecker(bare), backend=FakeBackend(ur))
+    arm0.connect()
+    with pytest.raises(ArmFault, match="camera"):     # the D455 body into the table
+        arm0.execute(planner0.plan(Q_HOME, [PoseGoal(make_T(down, [0.45, 0.1, 0.04]))]))
+    cell = CellGeometry(workspace_max=(0.85, 0.85, 0.55))
+    arm1 = UrRtdeArm("192.0.2.10", bare, checker=PlanChecker(bare, cell), backend=FakeBackend(ur))
+    arm1.connect()
+    with pytest.raises(ArmFault, match="workspace"):  # above the workspace box
+        arm1.execute(planner0.plan(Q_HOME, [PoseGoal(make_T(down, [0.3, 0.0, 0.65]))]))
     cb3 = TrajectoryPlanner(MODEL, dt=0.008).joint(Q_HOME, Q_HOME + 0.1)
     with pytest.raises(ArmFault, match="0.008"):
         arm.execute(cb3)                                    # wrong control period
