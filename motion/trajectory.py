@@ -13,7 +13,7 @@ Units: s, rad, rad/s, rad/s^2, rad/s^3, m. Arrays of joint values are (N, 6).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from typing import Sequence, Union
 
 import numpy as np
@@ -111,7 +111,6 @@ class Plan:
     dt: float
     segments: tuple[Segment, ...]
     speed_fraction: float = 1.0
-    meta: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         n = self.t.shape[0]
