@@ -108,7 +108,7 @@ def _calibrate_hardware(args: argparse.Namespace):
     board = BoardSpec.from_dict(cfg.board)
     model = ArmModel.from_name(cfg.robot_model, T_flange_tcp=make_T(p=cfg.tcp_offset_m))
     camera = RealSenseCamera(cfg.camera_serial, *cfg.camera_resolution, fps=cfg.camera_fps)
-    arm = UrRtdeArm(host=cfg.robot_host, model=model, frequency_hz=cfg.control_frequency_hz)
+    arm = UrRtdeArm(cfg.robot_host, model, series="e-series" if cfg.control_frequency_hz == 500 else "cb3")
     checker = plan_checker(cfg, model, DESIGN_T_FLANGE_CAM)
     planner = TrajectoryPlanner(model, dt=1.0 / cfg.control_frequency_hz)
 
@@ -123,9 +123,6 @@ def _calibrate_hardware(args: argparse.Namespace):
 
         def read_flange_pose(self):
             return arm.flange_pose()
-
-        def set_freedrive(self, on: bool):
-            arm.set_freedrive(on)
 
     camera.start()
     arm.connect()

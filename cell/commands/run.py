@@ -56,7 +56,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"caliper-cell run: {err}", file=sys.stderr)
         return 2
     model = ArmModel.from_name(config.robot_model, T_flange_tcp=make_T(p=config.tcp_offset_m))
-    arm = UrRtdeArm(host=config.robot_host, model=model, frequency_hz=config.control_frequency_hz)
+    arm = UrRtdeArm(config.robot_host, model, series="e-series" if config.control_frequency_hz == 500 else "cb3",
+                    checker=plan_checker(config, model, calibration.T_flange_cam))
     devices = CellDevices(arm=arm, camera=camera, recognizer=recognizer, T_flange_cam=calibration.T_flange_cam,
                           model=model, checker=plan_checker(config, model, calibration.T_flange_cam),
                           confirm=operator_confirm, truth=None, simulated=False)

@@ -4,7 +4,10 @@ Masks (SAM2 is not available): a temporal-variance prior over the video marks th
 region (pixels whose colour changes while the platform turns: the part, its shadow and the
 platform's mark); inside it, the platform top is fitted as a plane (RANSAC) on each frame's
 depth and the part is the largest connected set of pixels standing more than `min_height_m`
-above it. The size profile is the log-space mean/std (sigma floor 0.06) of the extents that
+above it, with the depth segmenter's own height threshold and opening (perception.segment_depth),
+so profile and inference masks follow one convention (Sec. 4.4: a mask or depth bias must not
+read as a size difference; e.g. a 3 mm flange that the segmenter drops at inference must not
+count in the profile either). The size profile is the log-space mean/std (sigma floor 0.06) of the extents that
 `perception.geometry.measure` gives on those masks, the same measurement as inference.
 Rendered views of an external reconstruction tool are ingested from a folder of images + masks.
 """
@@ -21,27 +24,28 @@ from perception.benchmark import layout as L
 from perception.benchmark.dataset import TurntableVideo
 from perception.frames import RGBDFrame
 from perception.geometry import MeasureParams, Measurement, measure, pixel_rays
-from perception.segment_depth import fit_plane_ransac
+from perception.segment_depth import DepthSegmenterParams, fit_plane_ransac
 from perception.size_profile import SIGMA_FLOOR, SizeProfile
 
-ONBOARD_VERSION = 1
+ONBOARD_VERSION = 2   # 2: part masks use the depth segmenter's height threshold and opening
 
 
 @dataclass(frozen=True)
 class TurntableMaskParams:
     """variance_frames: frames used for the variance prior; variance_quantile/-_floor: a pixel
     is "moving" when its grey-level std over them exceeds max(floor, quantile of all stds);
-    roi_dilate_px: growth of the moving region; min_height_m: part pixels stand this far above
-    the platform plane; plane_tol_m: RANSAC inlier band; seed: RANSAC sampling."""
+    roi_dilate_px: growth of the moving region; min_height_m / open_px: part pixels stand this far
+    above the platform plane, then a morphological opening (both the inference segmenter's);
+    plane_tol_m: RANSAC inlier band; seed: RANSAC sampling."""
 
     variance_frames: int = 60
     variance_quantile: float = 0.98
     variance_floor: float = 6.0
     roi_dilate_px: int = 6
-    min_height_m: float = 0.0025
+    min_height_m: float = DepthSegmenterParams.min_height_m
     plane_tol_m: float = 0.003
     ransac_iters: int = 150
-    close_px: int = 2
+    open_px: int = DepthSegmenterParams.open_px
     seed: int = 0
 
 
@@ -85,9 +89,9 @@ def part_mask(frame: RGBDFrame, roi: np.ndarray, params: TurntableMaskParams = T
     up = np.zeros(d.shape, np.uint8)
     sel = height > params.min_height_m
     up[v[sel], u[sel]] = 1
-    if params.close_px > 0:
-        kk = 2 * params.close_px + 1
-        up = cv2.morphologyEx(up, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (kk, kk)))
+    if params.open_px > 0:
+        kk = 2 * params.open_px + 1
+        up = cv2.morphologyEx(up, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (kk, kk)))
     up &= roi.astype(np.uint8)
     n_lab, lab, stats, _ = cv2.connectedComponentsWithStats(up, connectivity=8)
     if n_lab <= 1:
