@@ -81,7 +81,7 @@ def _pointer_geom(T_flange_tcp: np.ndarray) -> str:
     if np.linalg.norm(tip) < 1e-4:
         return ""
     return (f'<geom name="pointer" type="capsule" fromto="0 0 0 {vec(tip)}" size="0.006" '
-            f'rgba="0.85 0.3 0.1 1" mass="0.05" {ARM_COLLISION}/>')
+            f'rgba="0.55 0.56 0.58 1" mass="0.05" {ARM_COLLISION}/>')
 
 
 def arm_mjcf(spec: ArmSpec, T_world_base: np.ndarray, T_flange_tcp: np.ndarray,
