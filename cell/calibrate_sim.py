@@ -25,6 +25,7 @@ from calib.target import BoardDetector, BoardSpec
 from cell.backproject import part_point_in_base
 from cell.config import CellConfig
 from cell.sim_cell import GroundTruth, build_sim_scene, plan_checker
+from motion.errors import PlanRejected
 from motion.kinematics import ArmModel
 from motion.trajectory import JointGoal, TrajectoryPlanner
 from motion.transforms import make_T
@@ -40,16 +41,24 @@ from motion.arm_spec import load_arm_spec
 CALIBRATION_SPEED = 0.3
 
 
-class _CheckedArm:
-    """calib.routine's arm on SimArm: every move planned with ruckig and checked before it runs."""
+class CheckedCalibrationArm:
+    """calib.routine's arm on any `motion.arm.Arm`: every move is planned with ruckig and checked
+    (limits, workspace, collisions) before it runs. A direct move that the checks refuse is
+    retried through the home pose; if that is refused too, the PlanRejected propagates."""
 
-    def __init__(self, arm: SimArm, planner: TrajectoryPlanner, checker):
+    def __init__(self, arm, planner: TrajectoryPlanner, checker, home_q: np.ndarray,
+                 speed_fraction: float = CALIBRATION_SPEED):
         self.arm, self.planner, self.checker = arm, planner, checker
+        self.home_q, self.speed_fraction = np.asarray(home_q, float), speed_fraction
 
     def move_to(self, q: np.ndarray) -> None:
-        plan = self.planner.plan(self.arm.q(), [JointGoal(np.asarray(q, float), "calibration pose")],
-                                 CALIBRATION_SPEED)
-        self.checker.check(plan)
+        goal = JointGoal(np.asarray(q, float), "calibration pose")
+        try:
+            plan = self.planner.plan(self.arm.q(), [goal], self.speed_fraction)
+            self.checker.check(plan)
+        except PlanRejected:
+            plan = self.planner.plan(self.arm.q(), [JointGoal(self.home_q, "via home"), goal], self.speed_fraction)
+            self.checker.check(plan)
         self.arm.execute(plan)
 
     def read_q(self) -> np.ndarray:
@@ -87,7 +96,8 @@ def calibrate_in_simulation(out_file: str | Path, seed: int = 0, config: CellCon
     camera.start()
     intr = camera.intrinsics
     checker = plan_checker(config, model, DESIGN_T_FLANGE_CAM)
-    arm = _CheckedArm(sim_arm, TrajectoryPlanner(model, dt=sim_arm.control_period_s), checker)
+    arm = CheckedCalibrationArm(sim_arm, TrajectoryPlanner(model, dt=sim_arm.control_period_s), checker,
+                                config.home_q)
 
     # the board's pose, roughly: one view from home through the mount's design values
     view = BoardDetector(board).detect(camera.capture().rgb, intr)
@@ -104,8 +114,42 @@ def calibrate_in_simulation(out_file: str | Path, seed: int = 0, config: CellCon
                             board=board)
     report = report_dict(routine.result, TRUE_T_FLANGE_CAM, intr)
     report["calibration_file"] = str(path)
+    report.update(point_at_board_corners(arm, camera, board, routine.result.T_flange_cam, placement, world, config,
+                                         model))
     report.update(backprojection_check(routine.result.T_flange_cam, config, seed))
     return SimCalibration(routine, report, path)
+
+
+def point_at_board_corners(arm: CheckedCalibrationArm, camera: SimCamera, board: BoardSpec, T_flange_cam: np.ndarray,
+                           placement, world, config: CellConfig, model: ArmModel,
+                           hover_m: float = 0.015) -> dict:
+    """Validation: from home, locate the board with the calibrated mount, put the TCP `hover_m`
+    above three of its corners and measure (in the simulator) how far the TCP is from each
+    corner's true position, horizontally (mm)."""
+    from cell.backproject import hover_pose
+    from motion.trajectory import PoseGoal
+    from motion.transforms import inv_T, transform_points
+
+    arm.move_to(config.home_q)
+    view = BoardDetector(board).detect(camera.capture().rgb, camera.intrinsics)
+    if view.T_cam_target is None:
+        return {"corner_pointing_error_mm": None, "corner_pointing_note": f"board not seen from home: {view.detail}"}
+    T_base_target = arm.read_flange_pose() @ T_flange_cam @ view.T_cam_target
+    corners = board.corners_target()
+    picks = [0, len(corners) // 2, len(corners) - 1]
+    T_base_world = inv_T(world.T_world_base())
+    errors = []
+    for i in picks:
+        p_base = transform_points(T_base_target, corners[i])[0]
+        goal = hover_pose(p_base, hover_m, model.fk_tcp(config.home_q))
+        plan = arm.planner.plan(arm.read_q(), [PoseGoal(goal, f"corner {i}")], CALIBRATION_SPEED)
+        arm.checker.check(plan)
+        arm.arm.execute(plan)
+        tcp = (T_base_world @ world.site_pose("tcp"))[:3, 3]
+        truth = transform_points(T_base_world @ placement.T_world_target, corners[i])[0]
+        errors.append(1000 * float(np.linalg.norm(tcp[:2] - truth[:2])))
+    arm.move_to(config.home_q)
+    return {"corner_pointing_error_mm": errors, "corner_pointing_error_mm_max": max(errors)}
 
 
 def backprojection_check(T_flange_cam: np.ndarray, config: CellConfig, seed: int) -> dict:

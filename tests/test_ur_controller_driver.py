@@ -56,7 +56,7 @@ def controller():
 @pytest.fixture
 def arm(controller):
     controller()
-    a = ur_rtde_arm.UrRtdeArm(host=HOST)
+    a = ur_rtde_arm.UrRtdeArm(HOST, MODEL)
     a.connect()
     try:
         yield a

@@ -98,7 +98,8 @@ def _calibrate_hardware(args: argparse.Namespace):
     from cell.config import load_config
     from cell.sim_cell import plan_checker
     from motion.kinematics import ArmModel
-    from motion.trajectory import JointGoal, TrajectoryPlanner
+    from cell.calibrate_sim import CheckedCalibrationArm
+    from motion.trajectory import TrajectoryPlanner
     from motion.transforms import make_T
     from motion.ur_rtde_arm import UrRtdeArm
     from perception.realsense import RealSenseCamera
@@ -110,19 +111,8 @@ def _calibrate_hardware(args: argparse.Namespace):
     camera = RealSenseCamera(cfg.camera_serial, *cfg.camera_resolution, fps=cfg.camera_fps)
     arm = UrRtdeArm(cfg.robot_host, model, series="e-series" if cfg.control_frequency_hz == 500 else "cb3")
     checker = plan_checker(cfg, model, DESIGN_T_FLANGE_CAM)
-    planner = TrajectoryPlanner(model, dt=1.0 / cfg.control_frequency_hz)
-
-    class Arm:
-        def move_to(self, q):
-            plan = planner.plan(arm.q(), [JointGoal(np.asarray(q, float), "calibration pose")], 0.2)
-            checker.check(plan)
-            arm.execute(plan)
-
-        def read_q(self):
-            return arm.q()
-
-        def read_flange_pose(self):
-            return arm.flange_pose()
+    checked = CheckedCalibrationArm(arm, TrajectoryPlanner(model, dt=1.0 / cfg.control_frequency_hz), checker,
+                                    cfg.home_q, speed_fraction=0.2)
 
     camera.start()
     arm.connect()
@@ -139,7 +129,7 @@ def _calibrate_hardware(args: argparse.Namespace):
                                                is_collision_free=lambda q: not checker.collisions(q),
                                                q_start=arm.q(), rng=np.random.default_rng(args.seed),
                                                n_poses=args.poses)
-        routine = run_calibration(Arm(), camera, board, poses, capture_dir=args.capture_dir,
+        routine = run_calibration(checked, camera, board, poses, capture_dir=args.capture_dir,
                                   robot_model=cfg.robot_model)
         save_calibration(args.out, routine.result, intr, robot_model=cfg.robot_model, board=board)
         return routine.result, report_dict(routine.result, None, intr)
