@@ -59,7 +59,7 @@ class CellConfig:
     requested_class: str = ""
     min_margin: float = 0.02
     min_posterior: float = 0.5
-    max_size_z: float = 4.0
+    max_size_z: float = 3.0
     board: dict = field(default_factory=lambda: {"squares_x": 7, "squares_y": 5, "square_mm": 30.0,
                                                  "marker_mm": 22.0, "dictionary": "DICT_5X5_100", "legacy": False})
     capture_retries: int = 3
@@ -107,7 +107,7 @@ selection_policy = "most_confident"   # most_confident | requested_class | sweep
 requested_class = ""           # with requested_class, e.g. "nut_b"
 min_margin = 0.02              # refuse to point when the fused score margin is below this
 min_posterior = 0.5            # ... or when the top class's softmax posterior is below this
-max_size_z = 4.0               # ... or when the measured size is this many sigma off the class profile
+max_size_z = 3.0               # ... or when the measured size is this many sigma off the class profile
 
 [board]                        # the ChArUco calibration board (caliper-cell calibrate --print-board)
 squares_x = 7

@@ -56,7 +56,7 @@ def size_z(rec: Recognition, profile: SizeProfile | None) -> float | None:
 
 
 def judge(recognitions: Sequence[Recognition], min_margin: float, min_posterior: float,
-          profiles: dict[str, SizeProfile | None] | None = None, max_size_z: float = 4.0) -> list[Judgement]:
+          profiles: dict[str, SizeProfile | None] | None = None, max_size_z: float = 3.0) -> list[Judgement]:
     """Judge every recognition against the floors (see module docstring)."""
     out = []
     for i, rec in enumerate(recognitions):
