@@ -45,6 +45,7 @@ SAFETY_MODES = {
     10: "validate joint id", 11: "undefined safety mode", 12: "automatic mode safeguard stop",
     13: "system three position enabling stop",
 }
+RUNTIME_STOPPED = 1                  # RTDE runtime_state: 1 stopped, 2 playing, 4 paused
 _RUNNING_MODES = (1, 2)
 _STOP_MODES = (3, 5, 12, 13)
 _ESTOP_MODES = (6, 7)
@@ -165,7 +166,8 @@ class UrRtdeArm:
     given, runs the full pre-motion check on every plan before anything is streamed (otherwise
     the joint limits are checked). Timeouts (s): `connect_timeout_s` per attempt,
     `call_timeout_s` per blocking call, `max_pause_s` for how long the speed slider may hold a
-    plan back before `ExecutionTimeout`.
+    plan back before `ExecutionTimeout`, `recovery_timeout_s` for the whole protective-stop
+    recovery of `unlock_protective_stop`.
     """
 
     def __init__(self, host: str, model: ArmModel, *, series: str = "e-series",
@@ -173,7 +175,8 @@ class UrRtdeArm:
                  retry_delay_s: float = 1.0, connect_timeout_s: float = 5.0,
                  call_timeout_s: float = 2.0, lookahead_time_s: float = 0.1, gain: float = 300.0,
                  start_tolerance_rad: float = 0.01, scaling_ramp_s: float = 1.0,
-                 max_pause_s: float = 60.0, rtde_flags: int | None = None,
+                 max_pause_s: float = 60.0, recovery_timeout_s: float = 10.0,
+                 rtde_flags: int | None = None,
                  backend: UrRtdeBackend | None = None) -> None:
         if series not in CONTROL_PERIOD_S:
             raise ValueError(f"series must be one of {sorted(CONTROL_PERIOD_S)}, got {series!r}")
@@ -183,7 +186,8 @@ class UrRtdeArm:
             if not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"{name} must be >= 0 s, got {value!r}")
         for name, value in (("connect_timeout_s", connect_timeout_s),
-                            ("call_timeout_s", call_timeout_s), ("scaling_ramp_s", scaling_ramp_s)):
+                            ("call_timeout_s", call_timeout_s), ("scaling_ramp_s", scaling_ramp_s),
+                            ("recovery_timeout_s", recovery_timeout_s)):
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"{name} must be > 0 s, got {value!r}")
         if not 0.03 <= lookahead_time_s <= 0.2:
@@ -205,6 +209,7 @@ class UrRtdeArm:
         self.start_tolerance_rad = float(start_tolerance_rad)
         self.scaling_ramp_s = float(scaling_ramp_s)
         self.max_pause_s = float(max_pause_s)
+        self.recovery_timeout_s = float(recovery_timeout_s)
         self.rtde_flags = rtde_flags
         self.backend = backend if backend is not None else UrRtdeBackend()
         self._worker = _Worker()
@@ -426,8 +431,7 @@ class UrRtdeArm:
                 tau = min(tau + dt * scaling, plan.duration)
                 q_cmd = _interpolate(plan, tau)
                 self._validate_command(q_cmd, q_prev)
-                self._call(c.servoJ, list(q_cmd), 0.0, 0.0, servo_time, self.lookahead_time_s,
-                           self.gain, what="servoJ")
+                self._servo(q_cmd, servo_time, where)
                 sent += 1
                 max_err = max(max_err, float(np.abs(np.asarray(r.getActualQ()) - q_prev).max()))
                 q_prev = q_cmd
@@ -447,6 +451,20 @@ class UrRtdeArm:
         return ExecutionReport(duration_s=plan.duration, samples=sent,
                                max_tracking_error_rad=max_err, final_error_rad=final_err)
 
+    def _servo(self, q_cmd: np.ndarray, servo_time: float, where: str) -> None:
+        """One servoJ setpoint (6,) rad. ur-rtde raises RuntimeError (or blocks in its own
+        reconnect, which our deadline cuts) when the link drops mid-call: report that as the
+        typed stop / disconnection it is, whatever the client's wording."""
+        try:
+            self._call(self._control.servoJ, list(q_cmd), 0.0, 0.0, servo_time,
+                       self.lookahead_time_s, self.gain, what="servoJ")
+        except ExecutionTimeout as err:
+            self._raise_if_unsafe(f"{where} ({err})")
+            raise
+        except RuntimeError as err:                 # the client's own failure, not ours
+            self._raise_if_unsafe(f"{where} (servoJ failed: {err})")
+            raise ArmFault(f"servoJ failed {where}: {err}") from err
+
     def _settle(self, q_goal: np.ndarray, deadline: float, tol_rad: float = 1e-4) -> float:
         """Hold the last setpoint until the arm is there (or 1 s has passed); final error (rad)."""
         c, r = self._control, self._receive
@@ -457,8 +475,7 @@ class UrRtdeArm:
             if err < tol_rad or time.monotonic() > t_end:
                 return err
             self._raise_if_unsafe("while settling on the goal")
-            self._call(c.servoJ, list(q_goal), 0.0, 0.0, self.control_period_s,
-                       self.lookahead_time_s, self.gain, what="servoJ")
+            self._servo(q_goal, self.control_period_s, "while settling on the goal")
             c.waitPeriod(t_cycle)
 
     def move_to(self, q_goal: np.ndarray, speed_fraction: float = 0.1) -> ExecutionReport:
@@ -508,20 +525,54 @@ class UrRtdeArm:
             self._call(self._control.stopJ, what="stopJ", a=2.0, asynchronous=False)
 
     def unlock_protective_stop(self) -> None:
-        """Unlock a protective stop through the dashboard (port 29999) and re-upload the control
-        script; the cause must have been cleared. Raises ArmFault if the stop remains."""
+        """Recover from a protective stop the way a PolyScope 5 controller requires, each step
+        under our own deadline (`recovery_timeout_s`):
+
+        1. dashboard `close safety popup` + `unlock protective stop` (the controller refuses
+           within 5 s of the stop; the cause must have been cleared);
+        2. wait until the controller reports the normal safety mode (the unlock takes effect a
+           few cycles after the reply, and our receive buffer lags it);
+        3. dashboard `stop` the control program the stop paused, and wait until it is stopped;
+        4. clear the RTDE command register: a re-uploaded control script executes whatever
+           command it finds there on its first cycle, e.g. the servoJ that preceded the stop
+           (any ur-rtde command refused while no program runs sends its clear command);
+        5. re-upload the control script and wait until it runs, so the next command is not
+           refused (ur-rtde refuses every command while the program is stopped).
+
+        Raises ArmFault if the controller refuses a step or the stop remains."""
         self._ensure_connected()
+        deadline = time.monotonic() + self.recovery_timeout_s
+        r, c = self._receive, self._control
         dash = self._call(self.backend.dashboard, self.host, what="DashboardClient()")
         try:
             self._call(dash.connect, what="dashboard connect")
             self._call(dash.closeSafetyPopup, what="closeSafetyPopup")
-            self._call(dash.unlockProtectiveStop, what="unlockProtectiveStop")
+            try:
+                self._call(dash.unlockProtectiveStop, what="unlockProtectiveStop")
+            except RuntimeError as err:
+                raise ArmFault(f"the controller refused to unlock the protective stop ({err}); "
+                               "a UR controller refuses within 5 s of the stop: inspect and clear "
+                               "the cause, wait, then call unlock_protective_stop() again") from err
+            self._wait_until(lambda: int(r.getSafetyMode()) in _RUNNING_MODES
+                             and not r.isProtectiveStopped(), deadline,
+                             "the safety mode to return to normal after the unlock")
+            try:
+                self._call(dash.stop, what="dashboard stop")
+            except RuntimeError as err:            # "Failed to execute: stop": nothing to stop
+                log.info("dashboard stop on %s: %s", self.host, err)
+            self._wait_until(lambda: int(r.getRuntimeState()) == RUNTIME_STOPPED, deadline,
+                             "the paused control program to stop")
         finally:
             try:
                 self._call(dash.disconnect, what="dashboard disconnect")
             except (ExecutionTimeout, RuntimeError) as err:
                 log.warning("dashboard disconnect failed: %s", err)
-        self._call(self._control.reuploadScript, what="reuploadScript")
+        self._call(c.servoStop, what="servoStop (clears the command register)", a=10.0)
+        if not self._call(c.reuploadScript, what="reuploadScript"):
+            raise ArmFault(f"the controller at {self.host} did not accept the re-uploaded control "
+                           "script; is it in remote control?")
+        self._wait_until(lambda: bool(self._call(c.isProgramRunning, what="isProgramRunning")),
+                         deadline, "the re-uploaded control script to start")
         latched, self._latched = self._latched, None
         st = self.status()
         if st.state is not ArmState.OK:
@@ -529,6 +580,16 @@ class UrRtdeArm:
             raise ArmFault(f"the arm is still in {st.state.value} ({st.fault}) after unlocking; "
                            "clear the cause first")
 
+    def _wait_until(self, predicate: Callable[[], bool], deadline: float, what: str,
+                    period_s: float = 0.005) -> None:
+        """Poll `predicate` until it holds or `deadline` (time.monotonic(), s) passes."""
+        while not predicate():
+            if not self._connected():
+                raise ArmDisconnected(f"connection to {self.host} lost while waiting for {what}")
+            if time.monotonic() > deadline:
+                raise ArmFault(f"timed out after {self.recovery_timeout_s:g} s waiting for {what} "
+                               f"on {self.host}")
+            time.sleep(period_s)
 
 def _index(plan: Plan, tau: float) -> int:
     return min(len(plan) - 1, int(tau / plan.dt + 1e-9))

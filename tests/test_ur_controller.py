@@ -118,9 +118,13 @@ def dashboard(*commands: str) -> list[str]:
 
 
 def recover(r, c) -> None:
-    """Unlock a protective stop from the dashboard and re-upload the control script."""
+    """Unlock a protective stop from the dashboard and re-upload the control script. The stop
+    paused the program; the command register may still hold the streamed command that preceded
+    it, which the new script would execute at once: a command refused while no program runs
+    makes ur-rtde clear it first."""
     assert wait_for(lambda: "releasing" in dashboard("unlock protective stop")[1], 5.0)
     assert wait_for(lambda: not r.isProtectiveStopped(), 2.0)
+    assert not c.servoStop()
     assert c.reuploadScript()
     assert wait_for(c.isProgramRunning, 5.0)
 
@@ -315,6 +319,8 @@ def test_protective_stop_mid_move_holds_until_unlock_and_reupload(controller):
         assert r.getSafetyMode() == 3 and r.getSafetyStatusBits() & (1 << 2)
         assert "PROTECTIVE_STOP" in dashboard("safetymode")[1]
         assert not c.isProgramRunning()
+        # PolyScope 5 pauses the program on a protective stop (it does not end it)
+        assert r.getRuntimeState() == 4 and "PAUSED" in dashboard("programstate")[1]
         time.sleep(0.3)                                     # braked to rest short of the goal
         q_stop = np.array(r.getActualQ())
         assert np.abs(np.array(r.getActualQd())).max() < 1e-3
@@ -329,7 +335,7 @@ def test_protective_stop_mid_move_holds_until_unlock_and_reupload(controller):
         time.sleep(PSTOP_HOLD_S)
         assert "releasing" in dashboard("unlock protective stop")[1]
         assert wait_for(lambda: not r.isProtectiveStopped(), 1.0)
-        # after the unlock the program is still stopped: still nothing moves until a reupload
+        # after the unlock the program is still paused: still nothing moves until a reupload
         assert not c.moveJ(q0.tolist(), 1.0, 1.4)
         assert np.abs(np.array(r.getActualQ()) - q_stop).max() < 1e-4
         assert c.reuploadScript() and wait_for(c.isProgramRunning, 5.0)

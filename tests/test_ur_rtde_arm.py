@@ -37,6 +37,8 @@ class FakeUR:
         self.safety_mode = 1
         self.scaling = 1.0
         self.servoj_hang_s = 0.0
+        self.program = 2           # RTDE runtime_state: 2 playing, 4 paused, 1 stopped
+        self.command_cleared = False
 
 
 class FakeReceive:
@@ -53,6 +55,7 @@ class FakeReceive:
     def getSafetyMode(self): return 3 if self.ur.protective else (7 if self.ur.estop else self.ur.safety_mode)
     def isProtectiveStopped(self): return self.ur.protective
     def isEmergencyStopped(self): return self.ur.estop
+    def getRuntimeState(self): return 4 if self.ur.protective and self.ur.program == 2 else self.ur.program
 
 
 class FakeControl:
@@ -75,9 +78,20 @@ class FakeControl:
             self.ur.protective = True
         return True
 
-    def servoStop(self, a=10.0): self.ur.calls.append("servoStop"); return True
+    def servoStop(self, a=10.0):
+        self.ur.calls.append("servoStop")
+        self.ur.command_cleared = self.ur.program != 2   # ur-rtde clears when it refuses
+        return self.ur.program == 2
+
     def stopScript(self): self.ur.calls.append("stopScript")
-    def reuploadScript(self): self.ur.calls.append("reuploadScript"); return True
+
+    def reuploadScript(self):
+        assert self.ur.command_cleared, "re-uploaded with a stale command in the register"
+        self.ur.calls.append("reuploadScript")
+        self.ur.program = 2
+        return True
+
+    def isProgramRunning(self): return self.ur.program == 2 and not self.ur.protective
     def stopJ(self, a=2.0, asynchronous=False): self.ur.calls.append("stopJ")
 
     def moveJ(self, q, speed=1.05, acceleration=1.4, asynchronous=False):
@@ -91,7 +105,13 @@ class FakeDashboard:
     def connect(self): pass
     def disconnect(self): pass
     def closeSafetyPopup(self): pass
-    def unlockProtectiveStop(self): self.ur.protective = False; self.ur.calls.append("unlock")
+    def unlockProtectiveStop(self):
+        if self.ur.protective:
+            self.ur.program = 4            # the stop paused the program
+        self.ur.protective = False
+        self.ur.calls.append("unlock")
+
+    def stop(self): self.ur.program = 1; self.ur.calls.append("dashboard.stop")
 
 
 class FakeBackend(UrRtdeBackend):
@@ -194,6 +214,7 @@ def test_protective_stop_mid_plan_latches_until_unlocked(fake):
     ur.protective = True
     arm.unlock_protective_stop()
     assert "unlock" in ur.calls and "reuploadScript" in ur.calls
+    assert ur.calls.index("unlock") < ur.calls.index("dashboard.stop") < ur.calls.index("reuploadScript")
     assert arm.status().state is ArmState.OK
     ur.protective_after = None
     arm.execute(PLANNER.joint(ur.q, Q_HOME))

@@ -175,7 +175,7 @@ class Controller:
                     self.input_bits = (self.input_bits & ~0xFFFFFFFF) | int(v)
                 elif name == "input_bit_registers32_to_63":
                     self.input_bits = (self.input_bits & ~(0xFFFFFFFF << 32)) | (int(v) << 32)
-            if self.script is not None:
+            if self.script is not None and self.runtime_state == RuntimeState.PLAYING:
                 setpoint = self.script.servo_package(values)
                 if setpoint is not None:
                     self._servo_queue.append(setpoint)
@@ -340,7 +340,12 @@ class Controller:
         return bool(np.all(np.abs(self.world.arm_qd()) < 1e-3) and self.motion.done)
 
     def protective_stop(self, reason: str) -> None:
-        """Enter a protective stop: brake, end the program, report it in the safety words."""
+        """Enter a protective stop: brake, pause the program, report it in the safety words.
+
+        As on a PolyScope 5 controller the running program is paused, not ended (runtime state
+        PAUSED, the "program running" status bit cleared): after `unlock protective stop` it can
+        be resumed with the dashboard `play`, or stopped (`stop`) and replaced by a new upload.
+        Streamed setpoints that arrive while it is paused are dropped."""
         with self.lock:
             if self.safety_mode == SafetyMode.PROTECTIVE_STOP:
                 return
@@ -349,8 +354,10 @@ class Controller:
             self.fault_text = reason
             self._protective_stop_at = time.monotonic()
             self._pending_program = None
-            if self.script is not None:
-                self._end_program(f"protective stop: {reason}", brake=False)
+            if self.script is not None and self.runtime_state == RuntimeState.PLAYING:
+                log.info("control program paused: protective stop: %s", reason)
+                self.runtime_state = int(RuntimeState.PAUSED)
+                self._servo_queue.clear()
             self._brake(PROTECTIVE_STOP_DECEL)
 
     # ------------------------------------------------------------------ internals
@@ -380,7 +387,8 @@ class Controller:
             self._servo_queue.clear()
             self.script = ControlScript(self, fo, io)
             self.runtime_state = int(RuntimeState.PLAYING)
-        if self.script is not None and self._watchdog is not None:
+        if (self.script is not None and self._watchdog is not None
+                and self.runtime_state == RuntimeState.PLAYING):
             freq, reg = self._watchdog
             if now - self._last_kick.get(reg, now) > 1.0 / freq:
                 self._end_program(f"RTDE watchdog: {reg} not updated at {freq:g} Hz")

@@ -63,9 +63,10 @@ class ControlScript:
         self.async_wr_count = 0
         self.async_op_id = 0
         self.running = True
-        # a streamed setpoint left in the registers from before this program started (e.g. the
-        # one that caused a protective stop) is stale: it is not replayed until a new one arrives
-        self._stale_servo = self._in_vec(0) if self._in_int(0) == 11 else None
+        # No register is reset here: like ur_rtde's rtde_control.script, whatever command the
+        # client left in input_int_register_0 (e.g. the servoJ that preceded a protective stop)
+        # is executed on the first cycle. Clients clear it (ur_rtde's sendClearCommand, sent by
+        # any command refused while no program runs) before re-uploading.
         self._write_async(-1)          # reset_async_progress()
         self._out_int(0, READY)        # signal_ready()
 
@@ -157,10 +158,6 @@ class ControlScript:
             # registers only hold the latest one); the registers themselves when none was queued
             motion = c.motion if isinstance(c.motion, Servo) else Servo(c.q_ref, c.qd_max)
             setpoints = c.take_servo_setpoints()
-            if self._stale_servo is not None:
-                if not setpoints and np.array_equal(self._in_vec(0), self._stale_servo):
-                    return True
-                self._stale_servo = None
             if not setpoints and (motion is not c.motion
                                   or not np.array_equal(self._in_vec(0), motion.last_setpoint)):
                 setpoints = [self._servo_args()]
