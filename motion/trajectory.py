@@ -28,6 +28,7 @@ CONTROL_PERIOD_S = {"e-series": 0.002, "cb3": 0.008}
 """Controller periods (s): UR e-Series 500 Hz, CB3 125 Hz."""
 
 _OK = (Result.Working, Result.Finished)
+_RETIME_ATTEMPTS = 12  # slow-downs of a linear segment before its limit violation is reported
 _LIMIT_TOL = 1e-6  # relative slack on sampled limits (float round-off)
 _IK_EPS = 1e-12    # rad, round-off of the per-sample IK of linear segments
 _MAX_LINE_S = 60.0  # s; a line slower than this is next to a singularity
@@ -332,7 +333,7 @@ class TrajectoryPlanner:
             raise PlanRejected("singularity", f"the joint speed limits allow only {v_max:.2e} m/s "
                                "along this line (it passes too close to a singularity); approach "
                                "from another direction", segment=label)
-        for _ in range(6):
+        for _ in range(_RETIME_ATTEMPTS):
             traj = self._ruckig(self._otg1, [0.0], [length], [v_max], [a_max], [j_max],
                                 [-1e-9], [length + 1e-9], discrete=True)
             n = max(1, int(round(traj.duration / self.dt)))
