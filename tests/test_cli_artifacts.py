@@ -59,3 +59,17 @@ def test_sim_command_writes_the_report_keys(tmp_path, inventory):
     assert summary["pointing_error_mm_max"] < 3.0              # through the shipped (calibrated) hand-eye
     run_dir = Path(summary["run_dir"])
     assert (run_dir / "cycles.jsonl").is_file() and list((run_dir / "captures").glob("*.png"))
+
+
+def test_shipped_inventory_and_calibration_load():
+    """The artifacts the README's first command runs on ship with the package and load."""
+    from cell.artifacts import load_cell_calibration
+    from perception import Recognizer
+    from sim.d455 import d455_intrinsics
+    from sim.parts import part_names
+
+    rec = Recognizer.default()
+    assert sorted(rec.class_names) == sorted(part_names())
+    assert rec.fusion.theta > 0                          # fusion is on in the shipped inventory
+    calib = load_cell_calibration("", d455_intrinsics(1280, 720))
+    assert calib.T_flange_cam.shape == (4, 4)
