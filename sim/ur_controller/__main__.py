@@ -9,6 +9,12 @@ import sys
 import numpy as np
 
 
+def _default_robot_seed() -> int:
+    from sim.factory_calibration import DEFAULT_ROBOT_SEED
+
+    return DEFAULT_ROBOT_SEED
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m sim.ur_controller",
@@ -26,6 +32,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tcp", type=float, nargs=6, default=None, metavar="V",
                    help="TCP offset from the flange as a UR pose vector x y z rx ry rz (m, rad); "
                         "default: the flange, like a fresh installation")
+    p.add_argument("--factory-calibration", type=int, nargs="?", default=None, metavar="SEED",
+                   const=_default_robot_seed(),
+                   help="build the arm from a factory-calibrated DH row (sim/factory_calibration.py) "
+                        "instead of the nominal one, as a real controller knows its own; without SEED "
+                        "the cell's simulated robot (the one `caliper-cell sim` scenes use)")
     p.add_argument("--protective-stop-hold", type=float, default=5.0, metavar="S",
                    help="seconds before a protective stop may be unlocked (a real controller: 5)")
     p.add_argument("--verbose", "-v", action="count", default=0, help="log more (-v info, -vv debug)")
@@ -43,7 +54,13 @@ def main(argv: list[str] | None = None) -> int:
     from sim.ur_controller.net import NotLoopback
 
     try:
-        ctrl = Controller(host=args.host, arm=args.arm,
+        true_arm = None
+        if args.factory_calibration is not None:
+            from motion.arm_spec import load_arm_spec
+            from sim.factory_calibration import sample_true_arm
+
+            true_arm = sample_true_arm(load_arm_spec(args.arm), np.random.default_rng(args.factory_calibration))
+        ctrl = Controller(host=args.host, arm=args.arm, true_arm=true_arm,
                           q_initial=None if args.initial_q_deg is None else np.deg2rad(args.initial_q_deg),
                           T_flange_tcp=None if args.tcp is None else T_from_pose_vector(np.array(args.tcp)),
                           idle_timeout_s=args.idle_timeout, parent_pid=args.parent_pid,

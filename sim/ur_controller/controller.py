@@ -64,11 +64,13 @@ class Controller:
     def __init__(self, host: str = "127.0.0.1", arm: str = "ur5e", q_initial: np.ndarray | None = None,
                  T_flange_tcp: np.ndarray | None = None, idle_timeout_s: float = 300.0,
                  parent_pid: int | None = None, protective_stop_hold_s: float = 5.0,
-                 ports: tuple[int, int, int] = (30004, 29999, 30003)) -> None:
+                 ports: tuple[int, int, int] = (30004, 29999, 30003), true_arm=None) -> None:
         from sim.world import WorldSpec, build_world
 
         self.host = require_loopback(host)
-        self.world = build_world(WorldSpec(arm=arm, resolution=(320, 180)))
+        # `true_arm` (ArmSpec): the robot's own factory-calibrated kinematics; the physics and the
+        # reported TCP pose follow it, as a real controller reports with its calibration
+        self.world = build_world(WorldSpec(arm=arm, resolution=(320, 180), true_arm=true_arm))
         self.spec = self.world.arm_spec
         self.model = ArmModel(self.spec, T_flange_tcp=T_flange_tcp)
         self._kin = TcpKinematics(self.model)
