@@ -30,6 +30,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--record", type=Path, default=None, help="write an MP4 from the scene camera with annotations")
     p.add_argument("--runs-dir", type=Path, default=Path("runs"), help="where run directories go (default runs/)")
     p.add_argument("--report", type=Path, default=None, help="write the JSON summary here too")
+    p.add_argument("--through-rtde", action="store_true",
+                   help="drive the arm with the real driver (UrRtdeArm, ur-rtde client) through the loopback UR "
+                        "controller (started on 127.0.0.1 for the run, with the scene robot's factory calibration) "
+                        "instead of the in-process simulated arm; the camera follows the controller's joints")
     p.set_defaults(func=run)
 
 
@@ -67,6 +71,9 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError("--policy requested_class needs --request CLASS")
         recognizer = load_recognizer(config.inventory_dir)
         calibration = load_cell_calibration(config.calibration_file, d455_intrinsics(*config.camera_resolution))
+        if args.through_rtde and args.record:
+            raise ConfigError("--record follows the in-process simulated arm; it cannot be combined with "
+                              "--through-rtde (the arm then moves in the controller process)")
     except (ConfigError, ArtifactError, ValueError) as err:
         print(f"caliper-cell sim: {err}", file=sys.stderr)
         return 2
@@ -81,7 +88,17 @@ def run(args: argparse.Namespace) -> int:
     cycles: list[dict] = []
     video = SceneRecorder(args.record) if args.record else None
     summaries = []
+    controller = None
     try:
+        if args.through_rtde:
+            from cell.rtde_cell import launch_cell_controller
+            from sim.ur_controller import ControllerStartError
+
+            try:
+                controller = launch_cell_controller(config)
+            except ControllerStartError as err:
+                print(f"caliper-cell sim: {err}", file=sys.stderr)
+                return 2
         for k, (classes, seed) in enumerate(scenes):
             print(f"scene {k + 1}/{len(scenes)} (seed {seed}): {', '.join(classes)}")
             try:
@@ -89,7 +106,12 @@ def run(args: argparse.Namespace) -> int:
             except SceneError as err:
                 print(f"caliper-cell sim: {err}", file=sys.stderr)
                 return 2
-            devices, arm, _ = sim_devices(scene, config, recognizer, calibration.T_flange_cam, seed=seed)
+            if args.through_rtde:
+                from cell.rtde_cell import rtde_devices
+
+                devices, arm, _ = rtde_devices(scene, config, recognizer, calibration.T_flange_cam, seed=seed)
+            else:
+                devices, arm, _ = sim_devices(scene, config, recognizer, calibration.T_flange_cam, seed=seed)
             runner = CellRunner(devices, config, RunRecorder(run_dir, scene=k))
             if video is not None:
                 video.attach(scene.world, runner, arm)
@@ -100,7 +122,10 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if video is not None:
             video.close()
-    summary = merge_summaries(summaries, run_dir, calibration_file=str(calibration_path(config)))
+        if controller is not None:
+            controller.stop()
+    extra = {"arm": "UrRtdeArm via the loopback controller"} if args.through_rtde else {}
+    summary = merge_summaries(summaries, run_dir, calibration_file=str(calibration_path(config)), **extra)
     write_report(run_dir / "summary.json", summary)
     print(summary_table(cycles))
     print_summary(summary)
