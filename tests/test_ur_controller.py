@@ -432,3 +432,20 @@ def test_dashboard_fault_injection_is_a_protective_stop(controller):
         time.sleep(PSTOP_HOLD_S)
         recover(r, c)
         assert c.moveJ(HOME_Q.tolist(), 1.0, 1.4)
+
+
+def test_protective_stop_pauses_the_program_and_play_resumes_it(controller):
+    """PolyScope 5: a protective stop pauses the program; after the unlock, `play` resumes the same
+    program (no re-upload), while `play` during the stop is refused."""
+    with connected(controller) as (r, c):
+        assert dashboard("sim protective stop paused by the test")[1].startswith("Protective stop")
+        assert wait_for(r.isProtectiveStopped, 1.0)
+        assert r.getRuntimeState() == 4 and not c.isProgramRunning()
+        assert dashboard("play")[1].startswith("Failed")             # refused while stopped
+        time.sleep(PSTOP_HOLD_S)
+        assert "releasing" in dashboard("unlock protective stop")[1]
+        assert wait_for(lambda: not r.isProtectiveStopped(), 1.0)
+        assert dashboard("play")[1] == "Starting program\n"
+        assert wait_for(c.isProgramRunning, 2.0)
+        assert c.moveJ(HOME_Q.tolist(), 1.0, 1.4)
+        assert np.abs(np.array(r.getActualQ()) - HOME_Q).max() < 1e-3
