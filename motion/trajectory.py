@@ -473,3 +473,22 @@ def _first_violation(q, qd, qdd, qddd, lim: JointLimits, dt: float):
         first = (int(k), int(j), "joint position", float(q[k, j]), float(lim.q_max[j]))
         stretch = np.inf  # re-timing cannot fix a position
     return first, stretch
+
+
+def joint_path_deviation(points: np.ndarray, path: np.ndarray) -> float:
+    """Max over `points` (N, 6) rad of the Euclidean distance (rad) to the polyline through
+    `path` (M, 6) rad: how far a measured joint trajectory strays from the planned path's
+    geometry, whatever its timing."""
+    points = np.asarray(points, dtype=float).reshape(-1, 6)
+    path = np.asarray(path, dtype=float).reshape(-1, 6)
+    if len(points) == 0:
+        return 0.0
+    if len(path) == 1:
+        return float(np.linalg.norm(points - path[0], axis=1).max())
+    a, ab = path[:-1], np.diff(path, axis=0)
+    denom = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-18)
+    worst = 0.0
+    for p in points:
+        t = np.clip(np.einsum("ij,ij->i", p - a, ab) / denom, 0.0, 1.0)
+        worst = max(worst, float(np.linalg.norm(a + t[:, None] * ab - p, axis=1).min()))
+    return worst

@@ -29,7 +29,8 @@ from cell.config import CellConfig  # noqa: E402
 from cell.cycle import CellRunner  # noqa: E402
 from cell.records import RunRecorder, new_run_dir  # noqa: E402
 from cell.rtde_cell import (HOST, ControllerGroundTruth, ControllerSyncedCamera,  # noqa: E402
-                            joint_path_deviation, launch_cell_controller, rtde_devices)
+                            launch_cell_controller, rtde_devices)
+from motion.trajectory import joint_path_deviation  # noqa: E402
 from cell.sim_cell import GroundTruth, build_sim_scene, sim_devices  # noqa: E402
 from cell.sim_enroll import enroll_from_simulation  # noqa: E402
 from sim.d455 import TRUE_T_FLANGE_CAM  # noqa: E402

@@ -23,6 +23,7 @@ rtde_receive = pytest.importorskip("rtde_receive")
 rtde_io = pytest.importorskip("rtde_io")
 
 from motion import ArmModel  # noqa: E402
+from motion.trajectory import joint_path_deviation  # noqa: E402
 from motion.transforms import T_from_pose_vector  # noqa: E402
 from sim.layout import HOME_Q  # noqa: E402
 from sim.ur_controller import launch, require_loopback, NotLoopback  # noqa: E402
@@ -261,7 +262,7 @@ def test_servoj_stream_tracks_the_joint_path(controller):
         final = np.array(r.getActualQ())
         assert c.servoStop(2.0)
         actual = np.array(actual)
-        path_err = _max_distance_to_path(actual, plan)
+        path_err = joint_path_deviation(actual, plan)
         lag_err, lag = min((float(np.abs(actual[k:] - plan[:len(plan) - k]).max()), k) for k in range(10))
         final_err = float(np.abs(final - plan[-1]).max())
         period_ms = float(np.median(np.diff(stamps)) * 1e3)
@@ -272,17 +273,6 @@ def test_servoj_stream_tracks_the_joint_path(controller):
         assert path_err < 1e-3
 
 
-def _max_distance_to_path(points: np.ndarray, path: np.ndarray) -> float:
-    """Max over points (N, 6) of the Euclidean distance (rad) to the polyline `path` (M, 6)."""
-    a, b = path[:-1], path[1:]
-    ab = b - a
-    denom = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-18)
-    worst = 0.0
-    for p in points:
-        t = np.clip(np.einsum("ij,ij->i", p - a, ab) / denom, 0.0, 1.0)
-        d = np.linalg.norm(a + t[:, None] * ab - p, axis=1).min()
-        worst = max(worst, float(d))
-    return worst
 
 
 def test_speed_slider_slows_motion(controller):
