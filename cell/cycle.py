@@ -30,6 +30,7 @@ from motion.kinematics import ArmModel, Unreachable
 from motion.trajectory import JointGoal, LinearGoal, Plan, PoseGoal, TrajectoryPlanner
 from perception.errors import PerceptionError
 from perception.frames import Camera, CameraTimeout, RGBDFrame
+from perception.realsense import CameraError
 from perception.recognizer import Recognizer
 
 MAX_FAULTS_PER_RUN = 3
@@ -140,7 +141,7 @@ class CellRunner:
         except KeyboardInterrupt:
             self._last_fault = f"operator stop (Ctrl-C) in {state.value}"
             event = "stop"
-        except (ArmError, CameraTimeout, CellFault, PerceptionError) as err:
+        except (ArmError, CameraTimeout, CameraError, CellFault, PerceptionError, PlanRejected, Unreachable) as err:
             self._last_fault = f"{state.value}: {type(err).__name__}: {err}"
             event = "fault"
         cycle = self._cycle

@@ -8,6 +8,7 @@ Events: "ok" (the state's work succeeded), "retry" (try the same state again), "
 on the table), "none_sure" (parts seen but none the cell is sure of / may point at), "skip"
 (this target cannot be reached: try the next one), "finished" (the selection policy is
 satisfied), "fault", "recovered", "stop" (operator / Ctrl-C), "give_up" (too many faults).
+A fault during FAULT's own recovery stops the cell.
 """
 from __future__ import annotations
 
@@ -44,7 +45,8 @@ TRANSITIONS: dict[State, dict[str, State]] = {
     S.HOVER: {"ok": S.DROP, **_ALWAYS},
     S.DROP: {"ok": S.RETURN_HOME, **_ALWAYS},
     S.RETURN_HOME: {"ok": S.CAPTURE, "finished": S.DONE, **_ALWAYS},
-    S.FAULT: {"recovered": S.HOME, "give_up": S.STOPPED, "stop": S.STOPPED},
+    S.FAULT: {"recovered": S.HOME, "give_up": S.STOPPED, "stop": S.STOPPED,
+              "fault": S.STOPPED},          # the recovery itself failed: stop, do not retry
     S.DONE: {},
     S.STOPPED: {},
 }

@@ -130,3 +130,15 @@ def test_ctrl_c_mid_move_stops_gracefully(tmp_path, recognizer):
     assert read_cycles(summary)[-1]["outcome"] == "stopped"
     assert_at_rest_within_limits(arm)
     assert not camera._started
+
+
+def test_a_refused_home_move_is_a_fault_not_a_crash(tmp_path, recognizer):
+    """HOME's plan refused by the checks (home pose outside the configured workspace): the cell
+    faults, cannot recover either, and stops with a record instead of raising."""
+    config = CellConfig(workspace_max_m=np.array([0.70, 0.30, 0.30]))   # home TCP is higher than 0.3 m
+    runner, arm, _, scene = run_cell(tmp_path, recognizer, ["nut_g"], config=config)
+    arm.world.set_arm_q(config.drop_q)                                     # start away from home
+    summary = runner.run()
+    assert summary["final_state"] == "STOPPED"
+    assert any("PlanRejected" in f["why"] for f in summary["faults"])
+    assert_at_rest_within_limits(arm)
