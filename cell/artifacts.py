@@ -31,9 +31,14 @@ def load_recognizer(inventory_dir: str) -> Recognizer:
         raise ArtifactError(f"cannot use the inventory at {path}: {err}") from err
 
 
+def calibration_path(calibration_file: str) -> Path:
+    """The configured calibration file, or the shipped one of the simulated cell when empty."""
+    return Path(calibration_file) if calibration_file else SHIPPED_SIM_CALIBRATION
+
+
 def load_cell_calibration(calibration_file: str, intrinsics: Intrinsics) -> Calibration:
     """The calibration for a camera streaming `intrinsics` (refused if made with other intrinsics)."""
-    path = Path(calibration_file) if calibration_file else SHIPPED_SIM_CALIBRATION
+    path = calibration_path(calibration_file)
     try:
         return load_calibration(path, expected_intrinsics=intrinsics)
     except CalibrationFileError as err:

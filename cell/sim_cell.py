@@ -19,6 +19,7 @@ from motion.checks import Box, CameraBody, CellGeometry, PlanChecker
 from motion.kinematics import ArmModel
 from motion.transforms import inv_T, make_T, transform_points
 from perception.frames import RGBDFrame
+from perception.geometry import backproject_mask
 from perception.recognizer import Recognizer
 from sim.d455 import HOUSING_CENTRE_IN_CAM, HOUSING_SIZE_M, DepthNoiseModel
 from sim.factory_calibration import default_true_arm
@@ -54,6 +55,8 @@ class GroundTruth:
         return len(self.scene.truths)
 
     def identify(self, frame: RGBDFrame, mask: np.ndarray):
+        """(instance, true class, true visible-surface centroid in base, m) of the part under mask:
+        the clean depth of its ground-truth pixels back-projected with the true camera pose."""
         ids = frame.meta["instance_ids"][mask]
         ids = ids[ids >= 0]
         if ids.size == 0:
@@ -61,11 +64,7 @@ class GroundTruth:
         k = int(np.bincount(ids).argmax())
         if (ids == k).sum() < 0.5 * mask.sum():
             return None                              # the mask is mostly not this part
-        sel = (frame.meta["instance_ids"] == k) & (frame.meta["depth_clean"] > 0)
-        v, u = np.nonzero(sel)
-        z = frame.meta["depth_clean"][v, u]
-        K = frame.intrinsics
-        pts_cam = np.column_stack([(u - K.cx) / K.fx * z, (v - K.cy) / K.fy * z, z])
+        pts_cam = backproject_mask(frame.meta["depth_clean"], frame.meta["instance_ids"] == k, frame.intrinsics)
         centroid_world = transform_points(frame.meta["T_world_cam"], pts_cam).mean(axis=0)
         centroid_base = transform_points(self._T_base_world(), centroid_world)[0]
         return k, self.scene.truths[k].cls, centroid_base

@@ -40,7 +40,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from cell.artifacts import ArtifactError, load_cell_calibration, load_recognizer
+    from cell.artifacts import ArtifactError, calibration_path, load_cell_calibration, load_recognizer
     from cell.config import CellConfig, ConfigError, load_config
     from cell.cycle import CellRunner
     from cell.records import RunRecorder, new_run_dir, summary_table
@@ -125,18 +125,12 @@ def run(args: argparse.Namespace) -> int:
         if controller is not None:
             controller.stop()
     extra = {"arm": "UrRtdeArm via the loopback controller"} if args.through_rtde else {}
-    summary = merge_summaries(summaries, run_dir, calibration_file=str(calibration_path(config)), **extra)
+    summary = merge_summaries(summaries, run_dir, calibration_file=str(calibration_path(config.calibration_file)), **extra)
     write_report(run_dir / "summary.json", summary)
     print(summary_table(cycles))
     print_summary(summary)
     write_report(args.report, summary)
     return 0 if summary["final_state"] == "DONE" else 1
-
-
-def calibration_path(config) -> Path:
-    from cell.artifacts import SHIPPED_SIM_CALIBRATION
-
-    return Path(config.calibration_file) if config.calibration_file else SHIPPED_SIM_CALIBRATION
 
 
 def merge_summaries(summaries: list[dict], run_dir: Path, **extra) -> dict:
