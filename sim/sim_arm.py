@@ -14,7 +14,7 @@ outside its limits.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable
 
 import mujoco
@@ -36,12 +36,6 @@ class _Faults:
     disconnect_at: float | None = None
     frozen_joint: int | None = None
     frozen_from: float = 0.0
-
-
-@dataclass
-class _Track:
-    max_error: float = 0.0
-    errors: list = field(default_factory=list)
 
 
 class SimArm:
@@ -157,11 +151,10 @@ class SimArm:
             raise ArmFault(f"the arm cannot move in state {self._state.value}: {self._fault_text}")
         self._validate(plan)
         self._state = ArmState.MOVING
-        track = _Track()
+        max_error = 0.0
         faults = self._faults
         wall0 = time.perf_counter()
         t_sim0 = self.world.data.time
-        q_cmd = plan.q[0]
         for k in range(len(plan)):
             t = plan.t[k]
             if faults.disconnect_at is not None and t >= faults.disconnect_at:
@@ -178,23 +171,18 @@ class SimArm:
                 self._fault_text = f"protective stop at plan time {t:.3f} s"
                 raise ProtectiveStop(f"protective stop at plan time {t:.3f} s (segment "
                                      f"{plan.segment_at(k).label!r}); the arm stopped and waits for unlock")
-            q_cmd, qd_cmd, qdd_cmd = plan.q[k].copy(), plan.qd[k].copy(), plan.qdd[k].copy()
-            if faults.frozen_joint is not None and t >= faults.frozen_from:
-                j = faults.frozen_joint
-                held = self.world.arm_q()[j]
-                self.world.data.qpos[self.world.arm_qpos_adr[j]] = held
-                self.world.data.qvel[self.world.arm_dof_adr[j]] = 0.0
-            self.world.command_arm(q_cmd, qd_cmd, qdd_cmd)
+            frozen = faults.frozen_joint if faults.frozen_joint is not None and t >= faults.frozen_from else None
+            held = self.world.arm_q()[frozen] if frozen is not None else 0.0
+            self.world.command_arm(plan.q[k], plan.qd[k], plan.qdd[k])
             self.world.step(self._substeps)
-            if faults.frozen_joint is not None and t >= faults.frozen_from:
-                j = faults.frozen_joint
-                self.world.data.qpos[self.world.arm_qpos_adr[j]] = held
-                self.world.data.qvel[self.world.arm_dof_adr[j]] = 0.0
+            if frozen is not None:      # the seized joint did not move, whatever its servo did
+                self.world.data.qpos[self.world.arm_qpos_adr[frozen]] = held
+                self.world.data.qvel[self.world.arm_dof_adr[frozen]] = 0.0
                 mujoco.mj_forward(self.world.model, self.world.data)
             # the servo lands on the next sample's setpoint one period later
             ref = plan.q[min(k + 1, len(plan) - 1)]
             err = float(np.abs(self.world.arm_q() - ref).max())
-            track.max_error = max(track.max_error, err)
+            max_error = max(max_error, err)
             if err > FOLLOWING_ERROR_LIMIT_RAD:
                 self._decelerate()
                 self._state = ArmState.FAULT
@@ -218,7 +206,7 @@ class SimArm:
         self.world.step(self._substeps * 10)
         self._state = ArmState.OK
         final_err = float(np.abs(self.world.arm_q() - plan.q[-1]).max())
-        return ExecutionReport(duration_s=plan.duration, samples=len(plan), max_tracking_error_rad=track.max_error,
+        return ExecutionReport(duration_s=plan.duration, samples=len(plan), max_tracking_error_rad=max_error,
                                final_error_rad=final_err)
 
     # --- internals ---------------------------------------------------------------------------
