@@ -126,20 +126,6 @@ def motion_blur(image: np.ndarray, length_px: int, angle_deg: float = 0.0) -> np
     return cv2.filter2D(image, -1, k)
 
 
-def look_at(eye: np.ndarray, target: np.ndarray, up_hint: np.ndarray) -> np.ndarray:
-    """T_world_cam of an optical camera (+z forward, +y down) at eye (3,) looking at target (3,);
-    the camera's -y (image up) leans towards up_hint."""
-    z = np.asarray(target, float) - np.asarray(eye, float)
-    z /= np.linalg.norm(z)
-    y = -np.asarray(up_hint, float)
-    y = y - z * (y @ z)
-    if np.linalg.norm(y) < 1e-9:
-        raise ValueError("up_hint is parallel to the viewing direction; pass another up_hint")
-    y /= np.linalg.norm(y)
-    x = np.cross(y, z)
-    return make_T(np.column_stack([x, y, z]), eye)
-
-
 @dataclass(frozen=True)
 class ReferenceScene:
     """A typical eye-in-hand cell for tests and benchmarks (no simulator needed): a D455-like

@@ -40,6 +40,19 @@ def rot_z(angle: float) -> np.ndarray:
     return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
 
 
+def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0)) -> np.ndarray:
+    """T_world_cam of an optical camera (+z forward, +y down) at eye (3,) looking at target (3,),
+    its image-up (-y) leaning towards `up`."""
+    z = np.asarray(target, float) - np.asarray(eye, float)
+    z /= np.linalg.norm(z)
+    y = -np.asarray(up, float)
+    y = y - z * (y @ z)
+    if np.linalg.norm(y) < 1e-9:
+        raise ValueError("`up` is parallel to the viewing direction; pass another up vector")
+    y /= np.linalg.norm(y)
+    return make_T(np.column_stack([np.cross(y, z), y, z]), eye)
+
+
 def transform_points(T_a_b: np.ndarray, points_b: np.ndarray) -> np.ndarray:
     """Apply T_a_b to an (N, 3) array of points in frame b; returns points in frame a."""
     pts = np.asarray(points_b, dtype=float).reshape(-1, 3)

@@ -12,7 +12,7 @@ compensated (`gravcomp`), as the UR controller does with its dynamic model.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -46,8 +46,6 @@ class ArmMJCF:
     actuator_names: tuple[str, ...]
     kp: np.ndarray
     kv: np.ndarray
-    flange_body: str = "flange"
-    extras: dict = field(default_factory=dict)
 
 
 def _link_geoms(spec: ArmSpec, i: int) -> str:

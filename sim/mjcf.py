@@ -22,13 +22,6 @@ def quat_from_R(R: np.ndarray) -> np.ndarray:
     return q
 
 
-def R_from_quat(q: np.ndarray) -> np.ndarray:
-    """3x3 rotation matrix of a MuJoCo quaternion (w, x, y, z)."""
-    R = np.zeros(9)
-    mujoco.mju_quat2Mat(R, np.asarray(q, dtype=float))
-    return R.reshape(3, 3)
-
-
 def pose_attrs(T: np.ndarray) -> str:
     """`pos="..." quat="..."` attributes placing a child frame at T_parent_child."""
     return f'pos="{vec(T[:3, 3])}" quat="{vec(quat_from_R(T[:3, :3]))}"'

@@ -5,7 +5,7 @@ table top is the plane z = 0. Geometry in metres.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -76,12 +76,11 @@ def studio_lighting() -> Lighting:
 
 @dataclass(frozen=True)
 class Workcell:
-    """Table and surroundings. `table_texture` picks the procedural wood-like texture's colours."""
+    """Table and surroundings; table_rgb1 / table_rgb2 are the procedural wood-like texture's colours."""
 
     table_rgb1: tuple[float, float, float] = (0.80, 0.70, 0.55)
     table_rgb2: tuple[float, float, float] = (0.70, 0.58, 0.43)
     with_walls: bool = True
-    extras: dict = field(default_factory=dict)
 
     def assets_xml(self) -> str:
         return (

@@ -12,11 +12,11 @@ import mujoco
 import numpy as np
 
 from motion.arm_spec import ArmSpec, load_arm_spec
-from motion.transforms import make_T
+from motion.transforms import look_at, make_T
 from perception.frames import Intrinsics
 from sim import d455
 from sim.arm_mjcf import ARM_MATERIALS, ArmMJCF, arm_mjcf, servo_ctrl
-from sim.mjcf import num, R_from_quat, pose_attrs, quat_from_R, vec
+from sim.mjcf import num, pose_attrs, quat_from_R, vec
 from sim.workcell import Lighting, Workcell, workcell_lighting
 
 PHYSICS_DT = 0.002
@@ -151,7 +151,7 @@ def world_xml(spec: WorldSpec) -> tuple[str, dict[str, bytes], ArmMJCF | None, d
         assets.update(b_files)
     sw, sh = spec.scene_camera_resolution
     scene_intr = Intrinsics(fx=0.62 * sw, fy=0.62 * sw, cx=(sw - 1) / 2, cy=(sh - 1) / 2, width=sw, height=sh)
-    scene_cam = camera_xml(SCENE_CAMERA, _look_at(np.array([1.3, -1.55, 1.2]), np.array([-0.05, -0.3, 0.3])),
+    scene_cam = camera_xml(SCENE_CAMERA, look_at(np.array([1.3, -1.55, 1.2]), np.array([-0.05, -0.3, 0.3])),
                            scene_intr)
     offw = max(w, sw, 1280)
     offh = max(h, sh, 720)
@@ -181,19 +181,6 @@ def world_xml(spec: WorldSpec) -> tuple[str, dict[str, bytes], ArmMJCF | None, d
     return xml, assets, arm, cameras
 
 
-def _look_at(eye: np.ndarray, target: np.ndarray, up=np.array([0.0, 0.0, 1.0])) -> np.ndarray:
-    """T_world_cam (OpenCV optical frame) of a camera at `eye` looking at `target`."""
-    z = target - eye
-    z = z / np.linalg.norm(z)
-    x = np.cross(z, up)
-    if np.linalg.norm(x) < 1e-9:
-        x = np.array([1.0, 0.0, 0.0])
-    x = x / np.linalg.norm(x)
-    y = np.cross(z, x)
-    return make_T(np.column_stack([x, y, z]), eye)
-
-
-look_at = _look_at
 
 
 def _compile(xml: str, assets: dict[str, bytes]) -> mujoco.MjModel:
@@ -392,4 +379,4 @@ def build_world(spec: WorldSpec) -> SimWorld:
 
 
 __all__ = ["BoardPlacement", "PartPlacement", "SceneError", "SimWorld", "WorldSpec", "build_world",
-           "camera_xml", "look_at", "R_from_quat", "PHYSICS_DT", "WRIST_CAMERA", "SCENE_CAMERA"]
+           "camera_xml", "look_at", "PHYSICS_DT", "WRIST_CAMERA", "SCENE_CAMERA"]

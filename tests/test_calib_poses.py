@@ -6,7 +6,8 @@ import pytest
 from calib.consistency import rotation_spread_deg
 from calib.errors import PoseGenerationError
 from calib.poses import board_in_view, generate_calibration_poses, order_by_travel, path_length
-from calib.synthetic import look_at, reference_scene
+from calib.synthetic import reference_scene
+from motion.transforms import look_at
 from motion import ArmModel, Unreachable
 from motion.transforms import inv_T, transform_points
 

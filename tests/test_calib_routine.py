@@ -9,7 +9,8 @@ from calib.errors import CaptureAborted
 from calib.poses import generate_calibration_poses
 from calib.report import format_report, plot_report, report_dict, transform_error
 from calib.routine import CalibrationArm, CalibrationCamera, capture_manual, run_calibration
-from calib.synthetic import look_at, perturb_pose, reference_scene, render_board_image
+from calib.synthetic import perturb_pose, reference_scene, render_board_image
+from motion.transforms import look_at
 from calib.target import BoardDetector
 from motion import ArmModel, Unreachable
 from motion.transforms import inv_T, transform_points
