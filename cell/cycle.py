@@ -88,6 +88,7 @@ class _Cycle:
     plans: dict = field(default_factory=dict)
     executions: dict = field(default_factory=dict)
     truth: tuple | None = None
+    timing: dict = field(default_factory=dict)     # the recognizer's segment / embed / score+fuse seconds
     pointing_error_mm: float | None = None
     outcome: str = "in progress"
     ended: bool = False           # set by a handler; the loop then writes the cycle's record
@@ -240,7 +241,6 @@ class CellRunner:
             self.log(f"cycle {c.index}: {c.target.recognition.fine_class} skipped: {err}")
             return "skip"
         c.plans = {"hover": to_hover, "drop": to_drop, "home": to_home}
-        c.T_hover = T_hover
         return "ok"
 
     def _hover(self) -> str:
@@ -350,7 +350,7 @@ class CellRunner:
             "tracking_error_rad_max": max((e.max_tracking_error_rad for e in c.executions.values()), default=None),
             "true_class": c.truth[1] if c.truth else None,
             "pointing_error_mm": c.pointing_error_mm,
-            "perception_timing_s": getattr(c, "timing", {}),
+            "perception_timing_s": c.timing,
             "cycle_time_s": motion_s + compute_s, "motion_time_s": motion_s, "compute_time_s": compute_s,
         }
         self.rec.write_cycle(record)

@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Sequence
 
+import mujoco
 import numpy as np
 from tqdm import tqdm
 
@@ -109,7 +110,8 @@ def sample_placements(classes: Sequence[str], rng: np.random.Generator,
 
 def settle(world: SimWorld, max_s: float = MAX_SETTLE_S) -> float:
     """Step physics (arm holding still) until every part is at rest; returns the simulated time."""
-    world.command_arm(world.arm_q(), np.zeros(6)) if world.spec.with_arm else None
+    if world.spec.with_arm:
+        world.command_arm(world.arm_q(), np.zeros(6))
     t0 = world.data.time
     while world.data.time - t0 < max_s:
         world.step(25)
@@ -129,8 +131,6 @@ def visible_fractions(world: SimWorld, camera: str = WRIST_CAMERA) -> list[float
         for j in range(len(world.part_body_ids)):
             if j != k:
                 world.set_part_pose(j, make_T(p=(5.0 + j, 5.0, -3.0)))
-        import mujoco
-
         mujoco.mj_forward(world.model, world.data)
         _, _, alone = world.render(camera, depth=False, segmentation=True)
         world.data.qpos[:] = saved_qpos
