@@ -24,7 +24,8 @@ from calib.routine import RoutineResult, run_calibration
 from calib.target import BoardDetector, BoardSpec
 from cell.backproject import part_point_in_base
 from cell.config import CellConfig
-from cell.sim_cell import GroundTruth, build_sim_scene, plan_checker
+from cell.safety import plan_checker
+from cell.sim_cell import GroundTruth, build_sim_scene
 from motion.errors import PlanRejected
 from motion.kinematics import ArmModel
 from motion.trajectory import JointGoal, TrajectoryPlanner

@@ -14,32 +14,19 @@ import numpy as np
 
 from cell.config import CellConfig
 from cell.cycle import CellDevices
+from cell.safety import plan_checker
 from motion.arm_spec import load_arm_spec
-from motion.checks import Box, CameraBody, CellGeometry, PlanChecker
 from motion.kinematics import ArmModel
 from motion.transforms import inv_T, make_T, transform_points
 from perception.frames import RGBDFrame
 from perception.geometry import backproject_mask
 from perception.recognizer import Recognizer
-from sim.d455 import HOUSING_CENTRE_IN_CAM, HOUSING_SIZE_M, DepthNoiseModel
+from sim.d455 import DepthNoiseModel
 from sim.factory_calibration import default_true_arm
 from sim.scenes import Scene, generate_scene
 from sim.sim_arm import SimArm
 from sim.sim_camera import SimCamera
 from sim.world import WorldSpec, build_world
-
-
-def camera_body(T_flange_cam: np.ndarray) -> CameraBody:
-    """The D455 housing as a box on the flange, placed through the calibrated camera mount."""
-    return CameraBody(T_flange_cambody=T_flange_cam @ make_T(p=HOUSING_CENTRE_IN_CAM), size=HOUSING_SIZE_M)
-
-
-def plan_checker(config: CellConfig, model: ArmModel, T_flange_cam: np.ndarray) -> PlanChecker:
-    """Pre-motion checks for this cell: workspace box, table plane, obstacles, camera body."""
-    obstacles = tuple(Box(make_T(p=o.centre), tuple(o.size), o.name) for o in config.obstacles)
-    geometry = CellGeometry(workspace_min=tuple(config.workspace_min_m), workspace_max=tuple(config.workspace_max_m),
-                            table_top_z=config.table_z_m, obstacles=obstacles, camera=camera_body(T_flange_cam))
-    return PlanChecker(model, geometry)
 
 
 @dataclass

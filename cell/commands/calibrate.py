@@ -96,7 +96,7 @@ def _calibrate_hardware(args: argparse.Namespace):
     from calib.routine import run_calibration
     from calib.target import BoardDetector, BoardSpec
     from cell.config import load_config
-    from cell.sim_cell import plan_checker
+    from cell.safety import plan_checker
     from motion.kinematics import ArmModel
     from cell.calibrate_sim import CheckedCalibrationArm
     from motion.trajectory import TrajectoryPlanner

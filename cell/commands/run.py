@@ -35,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
     from cell.cycle import CellDevices, CellRunner
     from cell.records import RunRecorder, new_run_dir
     from cell.report import write_report
-    from cell.sim_cell import plan_checker
+    from cell.safety import plan_checker
     from motion.kinematics import ArmModel
     from motion.transforms import make_T
     from perception.realsense import CameraError, RealSenseCamera
@@ -56,10 +56,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"caliper-cell run: {err}", file=sys.stderr)
         return 2
     model = ArmModel.from_name(config.robot_model, T_flange_tcp=make_T(p=config.tcp_offset_m))
+    checker = plan_checker(config, model, calibration.T_flange_cam)
     arm = UrRtdeArm(config.robot_host, model, series="e-series" if config.control_frequency_hz == 500 else "cb3",
-                    checker=plan_checker(config, model, calibration.T_flange_cam))
+                    checker=checker)
     devices = CellDevices(arm=arm, camera=camera, recognizer=recognizer, T_flange_cam=calibration.T_flange_cam,
-                          model=model, checker=plan_checker(config, model, calibration.T_flange_cam),
+                          model=model, checker=checker,
                           confirm=operator_confirm, truth=None, simulated=False)
     runner = CellRunner(devices, config, RunRecorder(new_run_dir(args.runs_dir, "run")), max_cycles=args.max_cycles)
     summary = runner.run()

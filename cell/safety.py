@@ -1,0 +1,27 @@
+"""The cell's pre-motion checks: its workspace box, table, obstacles and the camera on the flange.
+
+Shared by the simulated and the hardware cell (and the calibration routines), so every motion
+of either is checked against the same geometry. Base frame, metres.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from cell.config import CellConfig
+from motion.checks import Box, CameraBody, CellGeometry, PlanChecker
+from motion.kinematics import ArmModel
+from motion.transforms import make_T
+from sim.d455 import HOUSING_CENTRE_IN_CAM, HOUSING_SIZE_M
+
+
+def camera_body(T_flange_cam: np.ndarray) -> CameraBody:
+    """The D455 housing as a box on the flange, placed through the calibrated camera mount."""
+    return CameraBody(T_flange_cambody=T_flange_cam @ make_T(p=HOUSING_CENTRE_IN_CAM), size=HOUSING_SIZE_M)
+
+
+def plan_checker(config: CellConfig, model: ArmModel, T_flange_cam: np.ndarray) -> PlanChecker:
+    """Pre-motion checks for this cell: workspace box, table plane, obstacles, camera body."""
+    obstacles = tuple(Box(make_T(p=o.centre), tuple(o.size), o.name) for o in config.obstacles)
+    geometry = CellGeometry(workspace_min=tuple(config.workspace_min_m), workspace_max=tuple(config.workspace_max_m),
+                            table_top_z=config.table_z_m, obstacles=obstacles, camera=camera_body(T_flange_cam))
+    return PlanChecker(model, geometry)
