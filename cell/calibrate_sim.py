@@ -25,6 +25,7 @@ from calib.target import BoardDetector, BoardSpec
 from cell.backproject import part_point_in_base
 from cell.config import CellConfig
 from cell.safety import plan_checker
+from cell.validate_calibration import point_at_corners, sim_truth_measure
 from cell.sim_cell import GroundTruth, build_sim_scene
 from motion.errors import PlanRejected
 from motion.kinematics import ArmModel
@@ -36,7 +37,7 @@ from sim.rigs import board_on_table
 from sim.scenes import PAPER_SCENES
 from sim.sim_arm import SimArm
 from sim.sim_camera import SimCamera
-from sim.world import WorldSpec, build_world
+from sim.world import BoardPlacement, SimWorld, WorldSpec, build_world
 from motion.arm_spec import load_arm_spec
 
 CALIBRATION_SPEED = 0.3
@@ -70,17 +71,27 @@ class CheckedCalibrationArm:
 
 
 @dataclass
-class SimCalibration:
-    routine: RoutineResult
-    report: dict
-    calibration_file: Path
+class SimCalibrationCell:
+    """The simulated calibration cell: a ChArUco board on the table (`placement`, its true pose),
+    the factory-calibrated arm, the noisy D455, and the checked arm that drives it."""
+
+    world: SimWorld
+    placement: BoardPlacement
+    model: ArmModel
+    sim_arm: SimArm
+    camera: SimCamera
+    arm: CheckedCalibrationArm
+
+    def close(self) -> None:
+        self.camera.stop()
+        self.sim_arm.close()
+        self.world.close()
 
 
-def calibrate_in_simulation(out_file: str | Path, seed: int = 0, config: CellConfig = CellConfig(),
-                            n_poses: int = 20, board: BoardSpec = BoardSpec(), capture_dir: str | Path | None = None,
-                            log=print) -> SimCalibration:
-    """Run the whole routine in MuJoCo, save the calibration file, and report against the truth."""
-    rng = np.random.default_rng(seed)
+def build_calibration_cell(config: CellConfig, board: BoardSpec, rng: np.random.Generator, seed: int,
+                           T_flange_cam_checks: np.ndarray = DESIGN_T_FLANGE_CAM) -> SimCalibrationCell:
+    """The board (random yaw from `rng`) in front of the simulated arm at home; the checker's camera
+    body is placed with `T_flange_cam_checks` (the design values until a calibration exists)."""
     image = cv2.cvtColor(board_image(board, px_per_square=96, quiet_zone_squares=0.0), cv2.COLOR_GRAY2RGB)
     placement = board_on_table(image, board.squares_x * board.square_m, board.squares_y * board.square_m,
                                centre_xy=(0.02, -0.47), yaw_rad=rng.uniform(-0.3, 0.3))
@@ -95,10 +106,27 @@ def calibrate_in_simulation(out_file: str | Path, seed: int = 0, config: CellCon
     sim_arm.connect()
     camera = SimCamera(world, np.random.default_rng(seed + 2), noise=DepthNoiseModel())
     camera.start()
-    intr = camera.intrinsics
-    checker = plan_checker(config, model, DESIGN_T_FLANGE_CAM)
+    checker = plan_checker(config, model, T_flange_cam_checks)
     arm = CheckedCalibrationArm(sim_arm, TrajectoryPlanner(model, dt=sim_arm.control_period_s), checker,
                                 config.home_q)
+    return SimCalibrationCell(world, placement, model, sim_arm, camera, arm)
+
+
+@dataclass
+class SimCalibration:
+    routine: RoutineResult
+    report: dict
+    calibration_file: Path
+
+
+def calibrate_in_simulation(out_file: str | Path, seed: int = 0, config: CellConfig = CellConfig(),
+                            n_poses: int = 20, board: BoardSpec = BoardSpec(), capture_dir: str | Path | None = None,
+                            log=print) -> SimCalibration:
+    """Run the whole routine in MuJoCo, save the calibration file, and report against the truth."""
+    rng = np.random.default_rng(seed)
+    cell = build_calibration_cell(config, board, rng, seed)
+    arm, camera, model, checker = cell.arm, cell.camera, cell.model, cell.arm.checker
+    intr = camera.intrinsics
 
     # the board's pose, roughly: one view from home through the mount's design values
     view = BoardDetector(board).detect(camera.capture().rgb, intr)
@@ -115,42 +143,12 @@ def calibrate_in_simulation(out_file: str | Path, seed: int = 0, config: CellCon
                             board=board)
     report = report_dict(routine.result, TRUE_T_FLANGE_CAM, intr)
     report["calibration_file"] = str(path)
-    report.update(point_at_board_corners(arm, camera, board, routine.result.T_flange_cam, placement, world, config,
-                                         model))
+    pointing = point_at_corners(arm, camera, board, routine.result.T_flange_cam,
+                                sim_truth_measure(cell.world, cell.placement.T_world_target, board), log=log)
+    report.update(pointing.to_dict())
+    cell.close()
     report.update(backprojection_check(routine.result.T_flange_cam, config, seed))
     return SimCalibration(routine, report, path)
-
-
-def point_at_board_corners(arm: CheckedCalibrationArm, camera: SimCamera, board: BoardSpec, T_flange_cam: np.ndarray,
-                           placement, world, config: CellConfig, model: ArmModel,
-                           hover_m: float = 0.015) -> dict:
-    """Validation: from home, locate the board with the calibrated mount, put the TCP `hover_m`
-    above three of its corners and measure (in the simulator) how far the TCP is from each
-    corner's true position, horizontally (mm)."""
-    from cell.backproject import hover_pose
-    from motion.trajectory import PoseGoal
-    from motion.transforms import inv_T, transform_points
-
-    arm.move_to(config.home_q)
-    view = BoardDetector(board).detect(camera.capture().rgb, camera.intrinsics)
-    if view.T_cam_target is None:
-        return {"corner_pointing_error_mm": None, "corner_pointing_note": f"board not seen from home: {view.detail}"}
-    T_base_target = arm.read_flange_pose() @ T_flange_cam @ view.T_cam_target
-    corners = board.corners_target()
-    picks = [0, len(corners) // 2, len(corners) - 1]
-    T_base_world = inv_T(world.T_world_base())
-    errors = []
-    for i in picks:
-        p_base = transform_points(T_base_target, corners[i])[0]
-        goal = hover_pose(p_base, hover_m, model.fk_tcp(config.home_q))
-        plan = arm.planner.plan(arm.read_q(), [PoseGoal(goal, f"corner {i}")], CALIBRATION_SPEED)
-        arm.checker.check(plan)
-        arm.arm.execute(plan)
-        tcp = (T_base_world @ world.site_pose("tcp"))[:3, 3]
-        truth = transform_points(T_base_world @ placement.T_world_target, corners[i])[0]
-        errors.append(1000 * float(np.linalg.norm(tcp[:2] - truth[:2])))
-    arm.move_to(config.home_q)
-    return {"corner_pointing_error_mm": errors, "corner_pointing_error_mm_max": max(errors)}
 
 
 def backprojection_check(T_flange_cam: np.ndarray, config: CellConfig, seed: int) -> dict:

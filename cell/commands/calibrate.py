@@ -14,7 +14,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "--config cell.toml runs it on the UR + RealSense: automatic collision-checked poses around "
                     "the board, or --manual (freedrive the arm, Enter to capture). --from-capture DIR re-solves "
                     "saved captures offline. All OpenCV closed-form methods are run, then a joint refinement "
-                    "over every corner; bad data is refused with the reason.")
+                    "over every corner; bad data is refused with the reason. --validate (with --config or "
+                    "--sim) calibrates nothing: it loads a calibration file, points the TCP a few mm above "
+                    "chosen board corners and reports the horizontal error (on hardware the operator measures "
+                    "it with a ruler at a prompt; in the simulation the ground truth does).")
     mode = p.add_mutually_exclusive_group(required=True)
     mode.add_argument("--sim", action="store_true", help="calibrate the simulated cell")
     mode.add_argument("--config", type=Path, help="calibrate the real cell described by this TOML")
@@ -28,6 +31,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--manual", action="store_true", help="with --config: freedrive + Enter instead of auto poses")
     p.add_argument("--seed", type=int, default=0, help="with --sim: board placement and pose sampling seed")
     p.add_argument("--plot", type=Path, default=None, help="write the residual plot (PNG) here")
+    p.add_argument("--validate", action="store_true",
+                   help="with --config or --sim: check an existing calibration by pointing the TCP at board corners")
+    p.add_argument("--corners", default=None, metavar="IDS",
+                   help="with --validate: ChArUco corner ids, e.g. 0,5,11 (default: the four outer corners + centre)")
+    p.add_argument("--calibration", type=Path, default=None, metavar="FILE",
+                   help="with --validate: calibration file to check (default: the config's calibration_file; "
+                        "with --sim the shipped simulated-cell calibration)")
+    p.add_argument("--correct-reach", action="store_true",
+                   help="with --validate: one corrective move from the TCP pose the arm reports, so the error "
+                        "left is the hand-eye's (default: land where the cycle would)")
     p.add_argument("--report", type=Path, default=None, help="write the JSON report to this file")
     p.set_defaults(func=run)
 
@@ -37,9 +50,13 @@ def run(args: argparse.Namespace) -> int:
     from calib.report import format_report, plot_report
     from cell.report import write_report
 
+    from motion.errors import PlanRejected
+
     try:
         if args.print_board:
             return _print_board(args)
+        if args.validate or args.corners or args.calibration or args.correct_reach:
+            return _validate(args)
         if args.sim:
             from cell.calibrate_sim import calibrate_in_simulation
 
@@ -57,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
             report = report_dict(result, None, capture.intrinsics)
         else:
             result, report = _calibrate_hardware(args)
-    except (CalibrationError, ValueError, RuntimeError, ImportError) as err:
+    except (CalibrationError, ValueError, RuntimeError, ImportError, PlanRejected) as err:
         print(f"caliper-cell calibrate: {err}", file=sys.stderr)
         return 2
     report["calibration_file"] = str(args.out)
@@ -86,6 +103,80 @@ def _print_board(args: argparse.Namespace) -> int:
     return 0
 
 
+def _validate(args: argparse.Namespace) -> int:
+    """`--validate`: point at board corners with an existing calibration, print a table, write the report."""
+    from calib.target import BoardSpec
+    from cell.config import CellConfig, load_config
+    from cell.report import write_report
+    from cell.validate_calibration import parse_corners, sim_truth_measure, validate_with_devices
+
+    if not args.validate:
+        raise ValueError("--corners, --calibration and --correct-reach go with --validate")
+    if not (args.sim or args.config):
+        raise ValueError("--validate needs --config cell.toml (hardware) or --sim")
+    cfg = load_config(args.config) if args.config else CellConfig()
+    corners = parse_corners(args.corners, BoardSpec.from_dict(cfg.board)) if args.corners else None
+    calibration = None if args.calibration is None else str(args.calibration)
+    if args.sim:
+        import numpy as np
+
+        from cell.calibrate_sim import build_calibration_cell
+
+        board = BoardSpec.from_dict(cfg.board)
+        cell = build_calibration_cell(cfg, board, np.random.default_rng(args.seed), args.seed)
+        try:
+            report = validate_with_devices(cfg, cell.sim_arm, cell.camera, calibration_file=calibration,
+                                           corners=corners, model=cell.model, correct_reach=args.correct_reach,
+                                           measure=sim_truth_measure(cell.world, cell.placement.T_world_target,
+                                                                     board))
+        finally:
+            cell.close()
+    else:
+        devices = _hardware_devices(cfg)
+        with devices:
+            report = validate_with_devices(cfg, devices.arm, devices.camera, calibration_file=calibration,
+                                           corners=corners, model=devices.model, correct_reach=args.correct_reach)
+    print(report.pop("table"))
+    write_report(args.report, report)
+    return 0
+
+
+class _HardwareDevices:
+    """The UR (UrRtdeArm) and the RealSense named in the configuration, opened on `with` and
+    closed after (camera started, arm connected). `model` is the planning model (nominal DH +
+    the configured TCP offset)."""
+
+    def __init__(self, cfg) -> None:
+        from motion.kinematics import ArmModel
+        from motion.transforms import make_T
+        from motion.ur_rtde_arm import UrRtdeArm
+        from perception.realsense import RealSenseCamera
+
+        self.model = ArmModel.from_name(cfg.robot_model, T_flange_tcp=make_T(p=cfg.tcp_offset_m))
+        self.camera = RealSenseCamera(cfg.camera_serial, *cfg.camera_resolution, fps=cfg.camera_fps)
+        self.arm = UrRtdeArm(cfg.robot_host, self.model,
+                             series="e-series" if cfg.control_frequency_hz == 500 else "cb3")
+
+    def __enter__(self) -> "_HardwareDevices":
+        self.camera.start()
+        try:
+            self.arm.connect()
+        except BaseException:
+            self.camera.stop()
+            raise
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        try:
+            self.camera.stop()
+        finally:
+            self.arm.close()
+
+
+def _hardware_devices(cfg) -> _HardwareDevices:
+    return _HardwareDevices(cfg)
+
+
 def _calibrate_hardware(args: argparse.Namespace):
     """The routine on the UR + RealSense named in the configuration."""
     import numpy as np
@@ -95,28 +186,20 @@ def _calibrate_hardware(args: argparse.Namespace):
     from calib.report import report_dict
     from calib.routine import run_calibration
     from calib.target import BoardDetector, BoardSpec
+    from cell.calibrate_sim import CheckedCalibrationArm
     from cell.config import load_config
     from cell.safety import plan_checker
-    from motion.kinematics import ArmModel
-    from cell.calibrate_sim import CheckedCalibrationArm
     from motion.trajectory import TrajectoryPlanner
-    from motion.transforms import make_T
-    from motion.ur_rtde_arm import UrRtdeArm
-    from perception.realsense import RealSenseCamera
     from sim.d455 import DESIGN_T_FLANGE_CAM
 
     cfg = load_config(args.config)
     board = BoardSpec.from_dict(cfg.board)
-    model = ArmModel.from_name(cfg.robot_model, T_flange_tcp=make_T(p=cfg.tcp_offset_m))
-    camera = RealSenseCamera(cfg.camera_serial, *cfg.camera_resolution, fps=cfg.camera_fps)
-    arm = UrRtdeArm(cfg.robot_host, model, series="e-series" if cfg.control_frequency_hz == 500 else "cb3")
+    devices = _hardware_devices(cfg)
+    model, arm, camera = devices.model, devices.arm, devices.camera
     checker = plan_checker(cfg, model, DESIGN_T_FLANGE_CAM)
     checked = CheckedCalibrationArm(arm, TrajectoryPlanner(model, dt=1.0 / cfg.control_frequency_hz), checker,
                                     cfg.home_q, speed_fraction=0.2)
-
-    camera.start()
-    arm.connect()
-    try:
+    with devices:
         intr = camera.intrinsics
         poses = None
         if not args.manual:
@@ -133,6 +216,3 @@ def _calibrate_hardware(args: argparse.Namespace):
                                   robot_model=cfg.robot_model)
         save_calibration(args.out, routine.result, intr, robot_model=cfg.robot_model, board=board)
         return routine.result, report_dict(routine.result, None, intr)
-    finally:
-        camera.stop()
-        arm.close()
