@@ -16,7 +16,6 @@ from cell.config import CellConfig, Obstacle
 from cell.safety import plan_checker
 from cell.validate_calibration import (StopValidation, corner_grid, default_corners, operator_measure,
                                        parse_corners, point_at_corners, sim_truth_measure, validate_with_devices)
-from motion.trajectory import TrajectoryPlanner
 from motion.transforms import make_T
 from sim.d455 import TRUE_T_FLANGE_CAM
 

@@ -19,8 +19,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "chosen board corners and reports the horizontal error (on hardware the operator measures "
                     "it with a ruler at a prompt; in the simulation the ground truth does).")
     mode = p.add_mutually_exclusive_group(required=True)
-    mode.add_argument("--sim", action="store_true", help="calibrate the simulated cell")
-    mode.add_argument("--config", type=Path, help="calibrate the real cell described by this TOML")
+    mode.add_argument("--sim", action="store_true", help="the simulated cell (calibrate it, or with --validate check a calibration on it)")
+    mode.add_argument("--config", type=Path, help="the real cell described by this TOML (calibrate it, or with --validate check its "
+                      "calibration_file)")
     mode.add_argument("--from-capture", type=Path, metavar="DIR", help="re-solve a saved capture directory")
     mode.add_argument("--print-board", type=Path, metavar="OUT", help="write the board as OUT.png and OUT.pdf "
                       "(true scale, with a 100 mm scale bar) and exit")
