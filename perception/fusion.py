@@ -134,13 +134,17 @@ def calibrate(scores: np.ndarray, L: np.ndarray, labels: np.ndarray,
     the grid's span, log lambda over its span). Labelled data that cannot tell settings apart
     (e.g. RLI12, which holds no scale-degenerate pair) thus keep the paper's values instead of
     switching fusion off; data that can, move them.
+
+    The default theta grid spans 0..1 in steps of 0.02: the margins of a unit-norm cosine head
+    reach 0.7 (our K = 10 head: median 0.39 on RLI12), and a grid that stops short of them can
+    only keep fusion off for a head's confident mistakes, whatever the labels say.
     """
     s = np.atleast_2d(np.asarray(scores, dtype=np.float64))
     Lm = np.atleast_2d(np.asarray(L, dtype=np.float64))
     y = np.asarray(labels).reshape(-1)
     if len(y) == 0 or len(y) != len(s):
         raise ValueError(f"calibration needs one label per detection, got {len(y)} labels for {len(s)} rows")
-    thetas = np.linspace(0.0, 0.3, 31) if thetas is None else np.sort(np.asarray(thetas, dtype=np.float64))
+    thetas = np.linspace(0.0, 1.0, 51) if thetas is None else np.sort(np.asarray(thetas, dtype=np.float64))
     lambdas = np.geomspace(1e-3, 1.0, 31) if lambdas is None else np.sort(np.asarray(lambdas, dtype=np.float64))
     m = appearance_margin(s)
     acc = np.empty((len(thetas), len(lambdas)))
