@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
+from scipy.spatial import cKDTree
 
 from perception.errors import PerceptionError
 from perception.frames import Intrinsics, sanitize_depth
@@ -199,13 +200,25 @@ def measure(depth: np.ndarray, mask: np.ndarray, intrinsics: Intrinsics,
 
 def mask_centroid(depth: np.ndarray, mask: np.ndarray, intrinsics: Intrinsics,
                   params: MeasureParams = MeasureParams()) -> np.ndarray:
-    """Robust (3,) centroid in `cam` (metres) of the visible surface under `mask`.
+    """Robust (3,) centroid in `cam` (metres) of the visible surface under `mask`, to point at.
 
-    Same erosion and outlier gates as `measure`. Raises MeasurementError when fewer than 3 valid
-    depth points remain (re-capture, or check the mask lies on the part).
+    Every mask pixel counts, not only the eroded, plane-fitting ones `measure` keeps: the
+    centroid is the mean of the points through all mask pixels, each at its own depth, or, where
+    the sensor gave none (dark surface, stereo shadow) or an outlier (outside the MAD depth
+    gate), at the depth of the nearest good pixel. Dropout on one side of a dark part then no
+    longer drags the centroid sideways, and the head of a lying screw (off the shaft's plane)
+    is not dropped. Raises MeasurementError when fewer than 3 good depth pixels are in the mask.
     """
-    meas = measure(depth, mask, intrinsics, params)
-    if meas.centroid_cam is None:
-        raise MeasurementError(f"no 3-D centroid for this mask: {meas.reason}; "
-                               "re-capture with the part in view of the depth sensor or fix the mask")
-    return meas.centroid_cam
+    d, m = _check_image(depth, mask, intrinsics)
+    v, u = np.nonzero(m)
+    z = d[v, u].astype(np.float64)
+    good = np.isfinite(z) & (z >= params.min_depth_m) & (z <= params.max_depth_m)
+    if good.sum() >= 3:
+        good[good] = _robust_keep(z[good], params.k_mad, params.floor_z_m)
+    if good.sum() < 3:
+        raise MeasurementError(f"no 3-D centroid for this mask: {int(good.sum())} of {len(z)} mask pixels have "
+                               "valid depth; re-capture with the part in view of the depth sensor or fix the mask")
+    if not good.all():
+        _, nearest = cKDTree(np.column_stack([u[good], v[good]])).query(np.column_stack([u[~good], v[~good]]))
+        z[~good] = z[good][nearest]
+    return backproject_pixels(u, v, z, intrinsics).mean(axis=0)

@@ -102,3 +102,18 @@ def test_shape_mismatch_is_a_clear_error():
     frame, ids = _scene([])
     with pytest.raises(ValueError, match="mask shape"):
         measure(frame.depth, ids[:10] == 0, K)
+
+
+def test_mask_centroid_is_not_dragged_by_depth_dropout_on_one_side():
+    """A dark part loses depth on one side; the pointing centroid must stay on the part centre."""
+    frame, ids = _scene([SynthPart("box", (0.08, 0.02, 0.01), yaw=0.3)], tilt=0.2)
+    mask = ids == 1
+    truth = backproject_mask(frame.depth, mask, K).mean(axis=0)
+    v, u = np.nonzero(mask)
+    holey = frame.depth.copy()
+    left = u < np.quantile(u, 0.3)
+    holey[v[left], u[left]] = 0.0                      # 30 % of the part without depth
+    holey[v[::50], u[::50]] = 5.0                      # and a few flying pixels far behind it
+    only_valid = backproject_mask(np.where(holey < 1.0, holey, 0.0), mask, K).mean(axis=0)
+    assert np.linalg.norm(only_valid - truth) > 0.005  # what a valid-pixels-only mean would do
+    assert np.linalg.norm(mask_centroid(holey, mask, K) - truth) < 0.0005
