@@ -3,12 +3,16 @@
 p_base = T_base_flange(q at capture, from the robot's own kinematics) @ T_flange_cam @ p_cam,
 with p_cam the robust centroid of the masked depth (perception.mask_centroid). The hover pose
 puts the TCP `hover_height_m` above that point with the tool z axis pointing straight down.
+The planner solves IK with the nominal arm model; `compensate_goal` corrects a goal for the
+robot's own (factory-calibrated) kinematics, which put the TCP ~0.5 mm off the nominal answer.
 """
 from __future__ import annotations
 
 import numpy as np
 
-from motion.transforms import make_T, transform_points
+from motion.arm import Arm
+from motion.kinematics import ArmModel
+from motion.transforms import inv_T, make_T, transform_points
 from perception.frames import RGBDFrame
 from perception.geometry import mask_centroid
 
@@ -50,3 +54,16 @@ def hover_pose(p_base: np.ndarray, hover_height_m: float, reference_tcp: np.ndar
     z = np.array([0.0, 0.0, -1.0])
     y = np.cross(z, x)
     return make_T(np.column_stack([x, y, z]), np.asarray(p_base, dtype=float) + np.array([0.0, 0.0, hover_height_m]))
+
+
+def compensate_goal(T_base_tcp_goal: np.ndarray, model: ArmModel, arm: Arm, q_near: np.ndarray) -> np.ndarray:
+    """The T_base_tcp to plan for (nominal model) so that the robot really reaches the goal.
+
+    The nominal IK solution q is sent through the controller's calibrated forward kinematics
+    (`arm.forward_kinematics`); the goal is moved by the residual E = T_goal @ inv(T_reached),
+    one fixed-point step (the calibration delta varies slowly with q, so the remaining error is
+    microns). Raises motion.Unreachable when the nominal IK has no solution.
+    """
+    q = model.ik_tcp(T_base_tcp_goal, q_near)
+    T_reached = arm.forward_kinematics(q)
+    return T_base_tcp_goal @ inv_T(T_reached) @ T_base_tcp_goal

@@ -18,7 +18,7 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from cell.backproject import hover_pose, major_axis_yaw_in_base, part_point_in_base
+from cell.backproject import compensate_goal, hover_pose, major_axis_yaw_in_base, part_point_in_base
 from cell.config import CellConfig
 from cell.records import RunRecorder, summary_table
 from cell.selection import Judgement, judge, select_target
@@ -225,9 +225,10 @@ class CellRunner:
         c = self._cycle
         model, f = self.dev.model, self.cfg.speed_fraction
         T_hover = hover_pose(c.p_base, self.cfg.hover_height_m, model.fk_tcp(self.cfg.home_q), c.yaw)
-        T_above = T_hover.copy()
-        T_above[:3, 3] += (0.0, 0.0, self.cfg.approach_m)
         try:
+            T_hover = compensate_goal(T_hover, model, self.dev.arm, self.cfg.home_q)
+            T_above = T_hover.copy()
+            T_above[:3, 3] += (0.0, 0.0, self.cfg.approach_m)
             to_hover = self.planner.plan(self.cfg.home_q, [PoseGoal(T_above, "above"),
                                                            LinearGoal(T_hover, "approach")], f)
             to_drop = self.planner.plan(to_hover.q[-1], [LinearGoal(T_above, "retreat"),

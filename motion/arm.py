@@ -100,6 +100,11 @@ class Arm(Protocol):
         """T_base_flange from the controller's own kinematics (TCP pose with zero TCP offset)."""
         ...
 
+    def forward_kinematics(self, q: np.ndarray) -> np.ndarray:
+        """T_base_tcp at joint vector q (6,) rad from the controller's own calibrated kinematics
+        (ur_rtde getForwardKinematics): where the TCP will really be when the arm reaches q."""
+        ...
+
     def execute(self, plan: Plan) -> ExecutionReport:
         """Stream the plan's setpoints at the control rate; returns when the arm is at rest."""
         ...

@@ -343,6 +343,19 @@ class UrRtdeArm:
         """T_base_flange = T_base_tcp @ inv(T_flange_tcp) (the TCP we set on connect)."""
         return self.tcp_pose() @ inv_T(self.model.tcp)
 
+    def forward_kinematics(self, q: np.ndarray) -> np.ndarray:
+        """T_base_tcp at q (6,) rad from the controller's calibrated kinematics (getForwardKinematics).
+
+        The TCP offset is passed explicitly: with q alone, ur_rtde leaves stale values in the
+        offset registers (ur_rtde issue 348) and the answer is wrong."""
+        self._ensure_connected()
+        q = np.asarray(q, dtype=float)
+        if q.shape != (6,) or not np.all(np.isfinite(q)):
+            raise ValueError(f"forward kinematics needs 6 finite joint angles, got {q}")
+        pose = self._call(self._control.getForwardKinematics, q.tolist(), list(pose_vector_from_T(self.model.tcp)),
+                          what="getForwardKinematics")
+        return T_from_pose_vector(np.asarray(pose, dtype=float))
+
     def _raise_if_unsafe(self, where: str) -> None:
         """Raise (and latch) the typed error for a stop, fault or lost link."""
         if not self._connected():

@@ -69,6 +69,7 @@ class SimArm:
         self._fault_text = ""
         self._connected = False
         self.spec = world.arm_spec
+        self._own_kinematics = ArmModel(self.spec, T_flange_tcp=world.spec.T_flange_tcp)
 
     # --- fault injection (tests) -------------------------------------------------------------
     def inject_protective_stop(self, at_plan_time_s: float) -> None:
@@ -116,6 +117,10 @@ class SimArm:
         """T_base_flange from the robot's own kinematics (getActualTCPPose with a zero TCP offset)."""
         self._require_connected()
         return inv_T(self.world.T_world_base()) @ self.world.site_pose("flange")
+
+    def forward_kinematics(self, q: np.ndarray) -> np.ndarray:
+        """T_base_tcp at q (6,) rad with the robot's own calibrated kinematics (getForwardKinematics)."""
+        return self._own_kinematics.fk_tcp(np.asarray(q, dtype=float))
 
     def stop(self) -> None:
         """Controlled stop: decelerate to rest at the joint acceleration limit."""

@@ -142,3 +142,25 @@ def test_a_refused_home_move_is_a_fault_not_a_crash(tmp_path, recognizer):
     assert summary["final_state"] == "STOPPED"
     assert any("PlanRejected" in f["why"] for f in summary["faults"])
     assert_at_rest_within_limits(arm)
+
+
+def test_hover_goal_is_compensated_for_the_robots_own_kinematics():
+    """The planner's IK is nominal; the simulated robot has a factory-calibration delta. Through
+    the controller's FK the compensated goal lands within microns, the nominal one does not."""
+    from cell.backproject import compensate_goal
+    from motion.trajectory import JointGoal, TrajectoryPlanner
+
+    config = CellConfig()
+    scene = build_sim_scene([], 0, config)
+    devices, arm, _ = sim_devices(scene, config, None, TRUE_T_FLANGE_CAM)
+    arm.connect()
+    model, planner = devices.model, TrajectoryPlanner(devices.model)
+    goal = model.fk_tcp(config.home_q)
+    goal[:3, 3] += (0.06, -0.04, -0.35)
+    errors = {}
+    for name, T_cmd in (("nominal", goal), ("compensated", compensate_goal(goal, model, arm, config.home_q))):
+        q = model.ik_tcp(T_cmd, config.home_q)
+        arm.execute(planner.plan(arm.q(), [JointGoal(q)], 0.5))
+        errors[name] = 1000 * np.linalg.norm(devices.truth.true_tcp()[:3, 3] - goal[:3, 3])
+    assert errors["nominal"] > 0.2, errors            # the delta is real, so the test can fail
+    assert errors["compensated"] < 0.05, errors
