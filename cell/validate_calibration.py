@@ -61,7 +61,7 @@ class CheckedArm(Protocol):
 class CornerResult:
     """One corner: ChArUco id, its grid row/col, its estimated base-frame position (m), the
     measured horizontal error (mm, None when skipped or not reached), status (`measured`,
-    `skipped`, `refused`, `not_visited`), the reason when refused, and `reach_offset_mm`: the
+    `skipped`, `refused`, `stopped` (the operator stopped here), `not_visited`), the reason when refused, and `reach_offset_mm`: the
     horizontal distance between the hover goal and the TCP the arm reports (its calibrated
     kinematics vs the planner's nominal model; None where the arm does not report one)."""
 
@@ -224,13 +224,16 @@ def point_at_corners(checked: CheckedArm, camera, board: BoardSpec, T_flange_cam
             at_hover = True
             res.reach_offset_mm = _reach_offset_mm(checked, T_hover)
             if correct_reach and res.reach_offset_mm is not None and res.reach_offset_mm > 0.05:
-                _correct_reach(checked, T_hover, i)
-                log(f"corner {i}: the arm reported its TCP {res.reach_offset_mm:.2f} mm off the goal; corrected")
-                res.reach_offset_mm = _reach_offset_mm(checked, T_hover)
+                try:
+                    _correct_reach(checked, T_hover, i)
+                    log(f"corner {i}: the arm reported its TCP {res.reach_offset_mm:.2f} mm off the goal; corrected")
+                    res.reach_offset_mm = _reach_offset_mm(checked, T_hover)
+                except (PlanRejected, ValueError) as err:
+                    log(f"corner {i}: reach correction refused ({err}); measuring where the arm is")
             try:
                 error = measure(i, p_base)
             except StopValidation:
-                stopped = True
+                stopped, res.status = True, "stopped"
                 log("validation stopped by the operator")
                 continue
             res.status, res.error_mm = ("skipped", None) if error is None else ("measured", float(error))

@@ -93,7 +93,7 @@ def test_operator_skip_and_stop_in_the_routine_end_at_home(cell):
     answers = iter(["0.7", "", "q"])
     result = point_at_corners(cell.arm, cell.camera, BOARD, TRUE_T_FLANGE_CAM,
                               operator_measure(BOARD, lambda _p: next(answers), QUIET), log=QUIET)
-    assert [c.status for c in result.corners] == ["measured", "skipped", "not_visited", "not_visited", "not_visited"]
+    assert [c.status for c in result.corners] == ["measured", "skipped", "stopped", "not_visited", "not_visited"]
     assert result.errors_mm == [0.7] and result.stopped_by_operator
     assert at_home(cell)
 

@@ -81,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
     report["calibration_file"] = str(args.out)
     print(format_report(result))
     for key in ("rotation_error_deg", "translation_error_mm", "opencv_best_method", "opencv_best_rotation_error_deg",
-                "opencv_best_translation_error_mm", "backprojection_error_mm_max"):
+                "opencv_best_translation_error_mm", "corner_pointing_error_mm_max", "backprojection_error_mm_max"):
         if key in report:
             print(f"{key:34s} {report[key]}")
     print(f"calibration file: {args.out}")
