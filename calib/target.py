@@ -135,11 +135,18 @@ class ViewLimits:
     min_corners: fewest ChArUco corners; max_rms_px: largest RMS reprojection error of the
     board pose (px); min_sharpness: smallest `laplacian_sharpness` of the board's image region
     (1/px^2), below which the view is taken as motion-blurred.
+    corner_outlier_sigmas / corner_outlier_min_px / max_corner_outlier_fraction: a corner whose
+    residual under the board pose exceeds max(sigmas x the view's robust corner noise, min_px)
+    is dropped and the pose refitted, worst first, at most that fraction of the corners
+    (`reject_corner_outliers`); 0 sigmas turns it off.
     """
 
     min_corners: int = 8
     max_rms_px: float = 1.0
     min_sharpness: float = 0.09
+    corner_outlier_sigmas: float = 3.5
+    corner_outlier_min_px: float = 0.1
+    max_corner_outlier_fraction: float = 0.3
 
 
 @dataclass
@@ -150,7 +157,8 @@ class BoardView:
     points_target (N, 3) matching board points (m); T_cam_target 4x4 board pose (None when no pose);
     rms_px RMS reprojection error of that pose; sharpness `laplacian_sharpness` of the board region;
     accepted/reason: `reason` is a code (`no_board`, `too_few_corners`, `collinear`,
-    `pose_failed`, `high_reprojection_error`, `motion_blur`) and `detail` a sentence.
+    `pose_failed`, `high_reprojection_error`, `motion_blur`) and `detail` a sentence;
+    outlier_ids (M,) ids of detected corners dropped as outliers of the board pose (not in ids).
     """
 
     ids: np.ndarray
@@ -163,6 +171,7 @@ class BoardView:
     reason: str | None = None
     detail: str = ""
     residuals_px: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    outlier_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
 
     @property
     def n_corners(self) -> int:
@@ -219,6 +228,40 @@ def board_pose(points_target: np.ndarray, corners_px: np.ndarray, intrinsics: In
     return make_T(cv2.Rodrigues(rvec)[0], tvec.reshape(3)), residuals
 
 
+# median of the norm of a 2-D isotropic Gaussian with per-axis sigma 1 (Rayleigh): sqrt(2 ln 2)
+_RAYLEIGH_MEDIAN = math.sqrt(2.0 * math.log(2.0))
+
+
+def reject_corner_outliers(points_target: np.ndarray, corners_px: np.ndarray, intrinsics: Intrinsics, *,
+                           sigmas: float = 3.5, min_px: float = 0.1, max_fraction: float = 0.3,
+                           min_keep: int = 4) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Drop corners that do not fit the board pose, worst first, refitting after each.
+
+    The corner noise is estimated robustly from the view itself (median residual norm /
+    sqrt(2 ln 2), per axis), so the test adapts to each camera; a corner is an outlier when its
+    residual norm exceeds max(sigmas x noise, min_px). At most floor(max_fraction x N) corners
+    go and at least min_keep stay. A shadow edge crossing a corner's window, or an occluder
+    beside it, biases that corner by pixels while its neighbours stay within a tenth of one.
+
+    points_target (N, 3) m, corners_px (N, 2) px. Returns (keep (N,) bool, T_cam_target 4x4 of
+    the kept corners, residuals_px (K, 2) of the kept corners)."""
+    points_target = np.asarray(points_target, np.float64)
+    corners_px = np.asarray(corners_px, np.float64)
+    keep = np.ones(len(corners_px), bool)
+    T, residuals = board_pose(points_target, corners_px, intrinsics)
+    budget = min(int(math.floor(max_fraction * len(keep))), len(keep) - min_keep)
+    while sigmas > 0 and budget > 0:
+        norms = np.linalg.norm(residuals, axis=1)
+        limit = max(sigmas * float(np.median(norms)) / _RAYLEIGH_MEDIAN, min_px)
+        worst = int(np.argmax(norms))
+        if norms[worst] <= limit:
+            break
+        keep[np.nonzero(keep)[0][worst]] = False
+        budget -= 1
+        T, residuals = board_pose(points_target[keep], corners_px[keep], intrinsics)
+    return keep, T, residuals
+
+
 class BoardDetector:
     """Detects a ChArUco board in images of one camera and judges each view.
 
@@ -266,10 +309,18 @@ class BoardDetector:
                                 ids, corners, sharpness=sharpness)
         obj, img = self._board.matchImagePoints(corners.reshape(-1, 1, 2).astype(np.float32), ids.reshape(-1, 1))
         points = np.asarray(obj, np.float64).reshape(-1, 3)
+        lim = self.limits
         try:
-            T, residuals = board_pose(points, corners, intrinsics)
+            keep, T, residuals = reject_corner_outliers(
+                points, corners, intrinsics, sigmas=lim.corner_outlier_sigmas, min_px=lim.corner_outlier_min_px,
+                max_fraction=lim.max_corner_outlier_fraction, min_keep=max(lim.min_corners, 4))
         except cv2.error as err:
             return self._reject("pose_failed", f"board pose failed: {err}", ids, corners, points, sharpness)
+        outlier_ids = ids[~keep]
+        ids, corners, points = ids[keep], corners[keep], points[keep]
+        if not keep.all() and self._board.checkCharucoCornersCollinear(ids.reshape(-1, 1).astype(np.int32)):
+            return self._reject("collinear", "the corners left after dropping outliers lie on one line",
+                                ids, corners, points, sharpness)
         rms = float(np.sqrt(np.mean(np.sum(residuals**2, axis=1))))
         if T[2, 3] <= 0 or not np.all(np.isfinite(T)):
             return self._reject("pose_failed", "board pose behind the camera or not finite",
@@ -285,7 +336,7 @@ class BoardDetector:
                                 "the arm was moving or the image is out of focus: wait longer before capture",
                                 ids, corners, points, sharpness, T, rms, residuals)
         return BoardView(ids=ids, corners_px=corners, points_target=points, T_cam_target=T, rms_px=rms,
-                         sharpness=sharpness, accepted=True, residuals_px=residuals)
+                         sharpness=sharpness, accepted=True, residuals_px=residuals, outlier_ids=outlier_ids)
 
 
 def detect_board(image: np.ndarray, spec: BoardSpec, intrinsics: Intrinsics,

@@ -2,6 +2,7 @@
 import re
 import zlib
 
+import cv2
 import numpy as np
 import pytest
 from PIL import Image
@@ -121,3 +122,40 @@ def test_weak_views_are_rejected_with_their_reason():
     assert v.reason == "too_few_corners" and 0 < v.n_corners < 8, (v.reason, v.n_corners)
     strict = BoardDetector(spec, ViewLimits(min_corners=25))
     assert strict.detect(img, K).reason == "too_few_corners"
+
+
+def _shadowed(img: np.ndarray, through_px: np.ndarray, angle_deg: float, factor: float) -> np.ndarray:
+    """img with a hard shadow (intensity x factor) on one side of a line through through_px."""
+    n = np.array([np.sin(np.deg2rad(angle_deg)), -np.cos(np.deg2rad(angle_deg))])
+    v, u = np.mgrid[0:img.shape[0], 0:img.shape[1]]
+    shade = np.where((u - through_px[0]) * n[0] + (v - through_px[1]) * n[1] > 0, factor, 1.0).astype(np.float32)
+    shade = cv2.GaussianBlur(shade, (0, 0), 0.7)
+    return np.clip(img.astype(np.float32) * shade[..., None], 0, 255).astype(np.uint8)
+
+
+def test_corner_biased_by_a_shadow_edge_is_dropped_and_the_pose_refitted():
+    # the arm's shadow edge running past a corner pulls it by pixels in the simulated cell
+    # (views at 1-2 px RMS beside views at 0.04 px); the view must survive without that corner
+    spec = SCENE.board
+    T = board_pose(spec, (20, -10, 25), 0.35)
+    truth_all = project_points(transform_points(T, spec.corners_target()), K)
+    img = _shadowed(render_board_image(spec, K, T, np.random.default_rng(1)), truth_all[9] + 1.0, 35.0, 0.3)
+    before = BoardDetector(spec, ViewLimits(corner_outlier_sigmas=0.0)).detect(img, K)
+    err_before = np.linalg.norm(before.corners_px - truth_all[before.ids], axis=1)
+    assert err_before[before.ids == 9][0] > 0.3            # the shadow really biases corner 9
+    view = BoardDetector(spec).detect(img, K)
+    assert view.accepted, view.detail
+    assert 9 in view.outlier_ids and 9 not in view.ids
+    assert len(view.outlier_ids) <= 3
+    err = np.linalg.norm(view.corners_px - truth_all[view.ids], axis=1)
+    assert err.max() < 0.15
+    assert view.rms_px < 0.5 * before.rms_px
+    rot = lambda v: rotation_angle_between(v.T_cam_target[:3, :3], T[:3, :3])
+    assert rot(view) < rot(before)
+
+
+def test_clean_view_keeps_all_its_corners():
+    spec = SCENE.board
+    T = board_pose(spec, (25, -15, 30), 0.4)
+    view = BoardDetector(spec).detect(render_board_image(spec, K, T, np.random.default_rng(2)), K)
+    assert view.accepted and view.n_corners == spec.n_corners and len(view.outlier_ids) == 0
