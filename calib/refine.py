@@ -12,10 +12,17 @@ T_flange_cam 0.1 deg along the weak direction of reprojection-only models (turni
 about the board centre, which every view looks at from about the same distance), which is
 worse than the closed-form methods. Parameters: 12 local increments, X = (R_X0 exp(w_X),
 t_X0 + dt_X), same for Y, then 6 per view.
+
+The weights are estimated from the data (variance components, `estimate_noise_sigmas`): the
+configured sigmas only start the estimate. With fixed sigmas the balance between corners and
+flange priors is whatever the configuration guessed; in the simulated cell the corners are
+good to 0.04 px and the flange poses to 1e-5 rad, and the guessed 0.3 px / 0.02 deg prior let
+each view's flange correction absorb its own board-pose error, which left the refinement
+only 1.1-1.7x better in rotation than OpenCV's closed forms instead of about 5x.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -34,7 +41,10 @@ class RefineOptions:
     robust beyond f_scale sigmas; corner_sigma_px: corner noise (px, per axis); robot_rot_sigma_deg /
     robot_trans_sigma_m: noise of the reported flange pose (0 takes the flange poses as exact).
     A view is an outlier when its RMS (px) exceeds max(outlier_factor x median view RMS,
-    min_outlier_px) or its flange correction exceeds max_flange_sigmas; at most max_rounds rounds."""
+    min_outlier_px) or its flange correction exceeds max_flange_sigmas; at most max_rounds rounds.
+    noise_rounds: re-estimations of the three sigmas from the residuals (variance components)
+    per round, 0 keeps them as given; min_*: floors of those estimates (they keep the problem
+    conditioned when a source is noise-free, as the simulator's flange poses nearly are)."""
 
     loss: str = "soft_l1"
     f_scale: float = 3.0
@@ -46,6 +56,10 @@ class RefineOptions:
     max_flange_sigmas: float = 6.0
     max_rounds: int = 3
     min_views: int = 3
+    noise_rounds: int = 4
+    min_corner_sigma_px: float = 0.005
+    min_robot_rot_sigma_deg: float = 1e-4
+    min_robot_trans_sigma_m: float = 5e-7
 
 
 @dataclass
@@ -64,6 +78,7 @@ class RefineResult:
     rms_px: float
     n_residuals: int
     residuals_px: dict[int, np.ndarray] = field(default_factory=dict)
+    noise: dict[str, float] = field(default_factory=dict)
 
     @property
     def rotation_std_deg(self) -> float:
@@ -180,6 +195,33 @@ def _solve(problem: _Problem, X0: np.ndarray, Y0: np.ndarray, options: RefineOpt
     return _apply(X0, res.x[:6]), _apply(Y0, res.x[6:12]), res
 
 
+def estimate_noise_sigmas(problem: _Problem, p: np.ndarray, X0: np.ndarray, Y0: np.ndarray,
+                          options: RefineOptions) -> RefineOptions:
+    """Variance-component (Helmert / Foerstner) update of the corner, flange-rotation and
+    flange-translation sigmas at the solution p: each group's new variance is its weighted
+    residual sum of squares over its redundancy n_g - tr(J_g N^-1 J_g^T). Returns options with
+    the three sigmas replaced (clipped to their floors); flange sigmas only when per-view
+    corrections are on."""
+    J = problem.jacobian(p, X0, Y0).toarray()
+    f = problem.whitened(p, X0, Y0)
+    Ninv = np.linalg.pinv(J.T @ J)
+    leverage = np.einsum("ij,jk,ik->i", J, Ninv, J)        # diagonal of the hat matrix
+    n_px = 2 * len(problem.view_of)
+    groups = {"px": slice(0, n_px)}
+    if problem.per_view:
+        n = len(problem.indices)
+        groups.update(rot=slice(n_px, n_px + 3 * n), trans=slice(n_px + 3 * n, n_px + 6 * n))
+    scale = {}
+    for name, g in groups.items():
+        redundancy = max(float(f[g].size - leverage[g].sum()), 1.0)
+        scale[name] = float(np.sqrt(np.sum(f[g] ** 2) / redundancy))
+    new = {"corner_sigma_px": max(options.corner_sigma_px * scale["px"], options.min_corner_sigma_px)}
+    if problem.per_view:
+        new["robot_rot_sigma_deg"] = max(options.robot_rot_sigma_deg * scale["rot"], options.min_robot_rot_sigma_deg)
+        new["robot_trans_sigma_m"] = max(options.robot_trans_sigma_m * scale["trans"], options.min_robot_trans_sigma_m)
+    return replace(options, **new)
+
+
 def _global_covariance(H: np.ndarray, n_views: int) -> np.ndarray:
     """12x12 covariance of the global parameters from the normal matrix H: the inverse of the
     Schur complement over the block-diagonal per-view part (6x6 blocks)."""
@@ -204,6 +246,11 @@ def refine_hand_eye(T_base_flange: np.ndarray, views: list[BoardView], intrinsic
     while True:
         problem = _Problem(T_base_flange, views, intrinsics, used, options)
         X, Y, res = _solve(problem, X, Y, options)
+        for _ in range(options.noise_rounds):
+            at = np.concatenate([np.zeros(12), res.x[12:]])      # the solution, linearised at (X, Y)
+            options = estimate_noise_sigmas(problem, at, X, Y, options)
+            problem = _Problem(T_base_flange, views, intrinsics, used, options)
+            X, Y, res = _solve(problem, X, Y, options)
         T_bf = problem.flange_poses(res.x)
         r_px = problem.pixel_residuals(X, Y, T_bf)
         if rounds >= options.max_rounds:
@@ -239,5 +286,7 @@ def refine_hand_eye(T_base_flange: np.ndarray, views: list[BoardView], intrinsic
         rp = single.pixel_residuals(X, Y, single.T_bf)
         per_view[i] = float(np.sqrt(np.mean(np.sum(rp**2, axis=1))))
         residuals[i] = rp
+    noise = {"corner_sigma_px": options.corner_sigma_px, "robot_rot_sigma_deg": options.robot_rot_sigma_deg,
+             "robot_trans_sigma_m": options.robot_trans_sigma_m}
     return RefineResult(X, Y, used, rejected, per_view, covariance,
-                        float(np.sqrt(np.mean(np.sum(r_px**2, axis=1)))), int(r_px.size), residuals)
+                        float(np.sqrt(np.mean(np.sum(r_px**2, axis=1)))), int(r_px.size), residuals, noise)

@@ -167,3 +167,27 @@ def test_detector_rejections_are_carried_into_the_result():
     r = solve_hand_eye(views, ds.T_base_flange, SCENE.intrinsics, outline_target=SCENE.board.outline_target())
     assert r.views_rejected[0].startswith("motion_blur")
     assert 0 not in r.views_used
+
+
+def test_noise_levels_are_estimated_so_precise_data_is_weighted_as_precise():
+    """Corners good to 0.05 px and flange poses to 1e-4 deg / 1 um (the simulated cell's
+    regime): the refinement must find those noise levels itself (the configured 0.3 px /
+    0.02 deg were used as fixed weights before). On these i.i.d. synthetic corners the fixed
+    weights cost little in rotation (medians 0.0034 vs 0.0041 deg over 8 sets); on the
+    rendered cell's views they cost 2-3x (calibrate --sim: 0.0102 -> 0.0030 deg)."""
+    from calib.refine import RefineOptions, refine_hand_eye
+
+    rows = []
+    for seed in range(4):
+        ds = dataset(300 + seed, n=15, noise_px=0.05, robot_rot_deg=1e-4, robot_trans_m=1e-6)
+        result = solve(ds)
+        rep = report_dict(result, SCENE.T_flange_cam)
+        rows.append((rep["rotation_error_deg"], rep["opencv_min_rotation_error_deg"],
+                     rep["translation_error_mm"], rep["opencv_min_translation_error_mm"]))
+    med = np.median(np.array(rows), axis=0)
+    assert med[1] / med[0] >= 1.3 and med[3] / med[2] >= 2.0
+    assert med[0] <= 0.01 and med[2] <= 0.05
+    ref = refine_hand_eye(ds.T_base_flange, ds.views, SCENE.intrinsics, result.T_flange_cam, result.T_base_target,
+                          options=RefineOptions())
+    assert 0.035 < ref.noise["corner_sigma_px"] < 0.07
+    assert ref.noise["robot_rot_sigma_deg"] < 2e-3      # configured 0.02; the data says ~1e-4
