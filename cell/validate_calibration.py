@@ -21,8 +21,9 @@ from typing import Callable, Protocol, Sequence
 import numpy as np
 
 from calib.target import BoardDetector, BoardSpec
-from cell.backproject import hover_pose
+from cell.backproject import compensate_goal, hover_pose
 from motion.errors import PlanRejected
+from motion.kinematics import Unreachable
 from motion.trajectory import Goal, JointGoal, LinearGoal, PoseGoal
 from motion.transforms import inv_T, transform_points
 
@@ -156,13 +157,6 @@ def _execute(checked: CheckedArm, goals: Sequence[Goal], retreat_m: float = 0.0)
     checked.arm.execute(plan)
 
 
-def _correct_reach(checked: CheckedArm, T_goal: np.ndarray, index: int) -> None:
-    """One move that cancels the offset between T_goal and the TCP position the arm reports."""
-    T_cmd = T_goal.copy()
-    T_cmd[:3, 3] += T_goal[:3, 3] - np.asarray(checked.arm.tcp_pose())[:3, 3]
-    _execute(checked, [PoseGoal(T_cmd, f"corner {index} reach correction")])
-
-
 def _reach_offset_mm(checked: CheckedArm, T_goal: np.ndarray) -> float | None:
     tcp_pose = getattr(checked.arm, "tcp_pose", None)
     if not callable(tcp_pose):
@@ -172,12 +166,13 @@ def _reach_offset_mm(checked: CheckedArm, T_goal: np.ndarray) -> float | None:
 
 def point_at_corners(checked: CheckedArm, camera, board: BoardSpec, T_flange_cam: np.ndarray, measure: Measure, *,
                      corners: Sequence[int] | None = None, hover_m: float = HOVER_M, approach_m: float = APPROACH_M,
-                     correct_reach: bool = False, log: Callable[[str], None] = print) -> CornerPointingResult:
+                     compensate: bool = True, log: Callable[[str], None] = print) -> CornerPointingResult:
     """Run the validation (see the module docstring). `camera.capture()` -> RGBDFrame;
-    `corners`: ChArUco ids (default `default_corners`). The planner uses the nominal arm model,
-    so the TCP lands where the cycle's would (the arm's calibrated kinematics differ by a few
-    tenths of a mm: `reach_offset_mm`); `correct_reach` adds one corrective move from the TCP
-    pose the arm reports, so the error left is the hand-eye's and the board detection's.
+    `corners`: ChArUco ids (default `default_corners`). The planner uses the nominal arm model;
+    with `compensate` (and an arm with `forward_kinematics`) the hover goal is corrected for the
+    robot's calibrated kinematics exactly as the cycle does (`cell.backproject.compensate_goal`),
+    so the error left is the hand-eye's and the board detection's; without it the factory
+    calibration adds a few tenths of a mm (`reach_offset_mm` shows how much).
     Raises ValidationError when the board is not seen from home; a refused way home propagates."""
     ids = list(default_corners(board) if corners is None else corners)
     bad = [i for i in ids if not 0 <= i < board.n_corners]
@@ -205,16 +200,19 @@ def point_at_corners(checked: CheckedArm, camera, board: BoardSpec, T_flange_cam
             if stopped:
                 continue
             T_hover = hover_pose(p_base, hover_m, T_ref)
-            T_above = T_hover.copy()
-            T_above[:3, 3] += (0.0, 0.0, approach_m)
-            down = [PoseGoal(T_above, f"above corner {i}"), LinearGoal(T_hover, f"down to corner {i}")]
             up = approach_m if at_hover else 0.0
             try:
+                T_plan = T_hover
+                if compensate and callable(getattr(checked.arm, "forward_kinematics", None)):
+                    T_plan = compensate_goal(T_hover, checked.planner.model, checked.arm, home_q)
+                T_above = T_plan.copy()
+                T_above[:3, 3] += (0.0, 0.0, approach_m)
+                down = [PoseGoal(T_above, f"above corner {i}"), LinearGoal(T_plan, f"down to corner {i}")]
                 try:
                     _execute(checked, down, up)
                 except (PlanRejected, ValueError):
                     _execute(checked, [JointGoal(home_q, "via home")] + down, up)
-            except (PlanRejected, ValueError) as err:   # refused before anything moved
+            except (PlanRejected, Unreachable, ValueError) as err:   # refused before anything moved
                 res.status, res.reason = "refused", str(err)
                 log(f"corner {i} (row {row}, col {col}): refused: {err}")
                 continue
@@ -223,13 +221,6 @@ def point_at_corners(checked: CheckedArm, camera, board: BoardSpec, T_flange_cam
                 raise
             at_hover = True
             res.reach_offset_mm = _reach_offset_mm(checked, T_hover)
-            if correct_reach and res.reach_offset_mm is not None and res.reach_offset_mm > 0.05:
-                try:
-                    _correct_reach(checked, T_hover, i)
-                    log(f"corner {i}: the arm reported its TCP {res.reach_offset_mm:.2f} mm off the goal; corrected")
-                    res.reach_offset_mm = _reach_offset_mm(checked, T_hover)
-                except (PlanRejected, ValueError) as err:
-                    log(f"corner {i}: reach correction refused ({err}); measuring where the arm is")
             try:
                 error = measure(i, p_base)
             except StopValidation:
@@ -330,7 +321,7 @@ HARDWARE_SPEED = 0.2
 def validate_with_devices(config, arm, camera, *, calibration_file: str | None = None,
                           corners: Sequence[int] | None = None, measure: Measure | None = None,
                           input_fn: Callable[[str], str] = input, model=None, speed_fraction: float = HARDWARE_SPEED,
-                          correct_reach: bool = False, log: Callable[[str], None] = print) -> dict:
+                          compensate: bool = True, log: Callable[[str], None] = print) -> dict:
     """The validation on a connected `arm` (motion.arm.Arm) and a started `camera` (Camera protocol):
     loads the calibration (`calibration_file`, default the config's) for the camera's intrinsics
     (cell.artifacts.ArtifactError when they differ), checks every move against the cell's geometry
@@ -354,7 +345,7 @@ def validate_with_devices(config, arm, camera, *, calibration_file: str | None =
                                     config.home_q, speed_fraction=speed_fraction)
     result = point_at_corners(checked, camera, board, calibration.T_flange_cam,
                               measure or operator_measure(board, input_fn, log), corners=corners,
-                              correct_reach=correct_reach, log=log)
+                              compensate=compensate, log=log)
     report = result.to_dict()
     report["calibration_file"] = str(path)
     report["table"] = format_corner_table(result)

@@ -54,20 +54,26 @@ def test_default_corners_are_the_outer_four_and_the_centre():
 def test_true_mount_points_sub_mm_and_a_3mm_mount_error_shows_as_3mm(cell):
     good = point_at_corners(cell.arm, cell.camera, BOARD, TRUE_T_FLANGE_CAM, truth(cell), log=QUIET)
     assert [c.status for c in good.corners] == ["measured"] * 5
-    assert good.max_mm < 1.0
+    assert good.max_mm < 0.3
+    assert all(c.reach_offset_mm < 0.05 for c in good.corners)   # goals compensated as in the cycle
     assert at_home(cell)
-    # the nominal planning model vs the robot's own kinematics: the arm reports where it landed
-    assert all(0.0 < c.reach_offset_mm < 1.5 for c in good.corners)
 
     off = TRUE_T_FLANGE_CAM @ make_T(p=(0.003, 0.0, 0.0))     # camera 3 mm off along flange x
-    bad = point_at_corners(cell.arm, cell.camera, BOARD, off, truth(cell), correct_reach=True, log=QUIET)
-    assert all(c.reach_offset_mm < 0.05 for c in bad.corners)  # the corrective move took the model error out
+    bad = point_at_corners(cell.arm, cell.camera, BOARD, off, truth(cell), log=QUIET)
     assert 2.6 < bad.median_mm < 3.4 and bad.max_mm < 3.5
     assert at_home(cell)
     d = bad.to_dict()
     assert d["corner_pointing_error_mm_max"] == pytest.approx(bad.max_mm)
     assert d["corner_pointing_measured"] == 5 and len(d["corner_pointing"]) == 5
     json.dumps(d)
+
+
+def test_without_compensation_the_factory_calibration_shows(cell):
+    """Nominal-model planning lands a few tenths of a mm off; the arm's reported TCP says so."""
+    raw = point_at_corners(cell.arm, cell.camera, BOARD, TRUE_T_FLANGE_CAM, truth(cell), corners=[0, 23],
+                           compensate=False, log=QUIET)
+    assert all(0.3 < c.error_mm < 1.0 for c in raw.corners)
+    assert all(abs(c.reach_offset_mm - c.error_mm) < 0.2 for c in raw.corners)
 
 
 def test_operator_measure_validates_and_re_asks():
@@ -109,7 +115,7 @@ def test_a_refused_corner_is_recorded_and_the_rest_are_measured(cell):
                               log=QUIET)
     refused, measured = result.corners
     assert refused.status == "refused" and "clamp" in refused.reason and refused.error_mm is None
-    assert measured.status == "measured" and measured.error_mm < 1.0
+    assert measured.status == "measured" and measured.error_mm < 0.3
     assert result.to_dict()["corner_pointing_refused"] == 1
     assert at_home(cell)
 

@@ -39,9 +39,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--calibration", type=Path, default=None, metavar="FILE",
                    help="with --validate: calibration file to check (default: the config's calibration_file; "
                         "with --sim the shipped simulated-cell calibration)")
-    p.add_argument("--correct-reach", action="store_true",
-                   help="with --validate: one corrective move from the TCP pose the arm reports, so the error "
-                        "left is the hand-eye's (default: land where the cycle would)")
+    p.add_argument("--no-compensate", action="store_true",
+                   help="with --validate: plan the hover poses with the nominal arm model only (no correction for "
+                        "the robot's calibrated kinematics, which the cycle applies), to see that share of the error")
     p.add_argument("--report", type=Path, default=None, help="write the JSON report to this file")
     p.set_defaults(func=run)
 
@@ -56,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         if args.print_board:
             return _print_board(args)
-        if args.validate or args.corners or args.calibration or args.correct_reach:
+        if args.validate or args.corners or args.calibration or args.no_compensate:
             return _validate(args)
         if args.sim:
             from cell.calibrate_sim import calibrate_in_simulation
@@ -112,7 +112,7 @@ def _validate(args: argparse.Namespace) -> int:
     from cell.validate_calibration import parse_corners, sim_truth_measure, validate_with_devices
 
     if not args.validate:
-        raise ValueError("--corners, --calibration and --correct-reach go with --validate")
+        raise ValueError("--corners, --calibration and --no-compensate go with --validate")
     if not (args.sim or args.config):
         raise ValueError("--validate needs --config cell.toml (hardware) or --sim")
     cfg = load_config(args.config) if args.config else CellConfig()
@@ -127,7 +127,7 @@ def _validate(args: argparse.Namespace) -> int:
         cell = build_calibration_cell(cfg, board, np.random.default_rng(args.seed), args.seed)
         try:
             report = validate_with_devices(cfg, cell.sim_arm, cell.camera, calibration_file=calibration,
-                                           corners=corners, model=cell.model, correct_reach=args.correct_reach,
+                                           corners=corners, model=cell.model, compensate=not args.no_compensate,
                                            measure=sim_truth_measure(cell.world, cell.placement.T_world_target,
                                                                      board))
         finally:
@@ -136,7 +136,7 @@ def _validate(args: argparse.Namespace) -> int:
         devices = _hardware_devices(cfg)
         with devices:
             report = validate_with_devices(cfg, devices.arm, devices.camera, calibration_file=calibration,
-                                           corners=corners, model=devices.model, correct_reach=args.correct_reach)
+                                           corners=corners, model=devices.model, compensate=not args.no_compensate)
     print(report.pop("table"))
     write_report(args.report, report)
     return 0
