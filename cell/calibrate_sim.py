@@ -23,13 +23,13 @@ from calib.report import report_dict
 from calib.routine import RoutineResult, run_calibration
 from calib.target import BoardDetector, BoardSpec
 from cell.backproject import part_point_in_base
+from cell.calibration_arm import CheckedCalibrationArm
 from cell.config import CellConfig
 from cell.safety import plan_checker
 from cell.validate_calibration import point_at_corners, sim_truth_measure
 from cell.sim_cell import GroundTruth, build_sim_scene
-from motion.errors import PlanRejected
 from motion.kinematics import ArmModel
-from motion.trajectory import JointGoal, TrajectoryPlanner
+from motion.trajectory import TrajectoryPlanner
 from motion.transforms import make_T
 from sim.d455 import DESIGN_T_FLANGE_CAM, TRUE_T_FLANGE_CAM, DepthNoiseModel
 from sim.factory_calibration import default_true_arm
@@ -39,36 +39,6 @@ from sim.sim_arm import SimArm
 from sim.sim_camera import SimCamera
 from sim.world import BoardPlacement, SimWorld, WorldSpec, build_world
 from motion.arm_spec import load_arm_spec
-
-CALIBRATION_SPEED = 0.3
-
-
-class CheckedCalibrationArm:
-    """calib.routine's arm on any `motion.arm.Arm`: every move is planned with ruckig and checked
-    (limits, workspace, collisions) before it runs. A direct move that the checks refuse is
-    retried through the home pose; if that is refused too, the PlanRejected propagates."""
-
-    def __init__(self, arm, planner: TrajectoryPlanner, checker, home_q: np.ndarray,
-                 speed_fraction: float = CALIBRATION_SPEED):
-        self.arm, self.planner, self.checker = arm, planner, checker
-        self.home_q, self.speed_fraction = np.asarray(home_q, float), speed_fraction
-
-    def move_to(self, q: np.ndarray) -> None:
-        goal = JointGoal(np.asarray(q, float), "calibration pose")
-        try:
-            plan = self.planner.plan(self.arm.q(), [goal], self.speed_fraction)
-            self.checker.check(plan)
-        except PlanRejected:
-            plan = self.planner.plan(self.arm.q(), [JointGoal(self.home_q, "via home"), goal], self.speed_fraction)
-            self.checker.check(plan)
-        self.arm.execute(plan)
-
-    def read_q(self) -> np.ndarray:
-        return self.arm.q()
-
-    def read_flange_pose(self) -> np.ndarray:
-        return self.arm.flange_pose()
-
 
 @dataclass
 class SimCalibrationCell:

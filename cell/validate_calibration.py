@@ -43,7 +43,7 @@ class ValidationError(RuntimeError):
 
 
 class CheckedArm(Protocol):
-    """What the routine needs of `cell.calibrate_sim.CheckedCalibrationArm`: the driver `arm`
+    """What the routine needs of `cell.calibration_arm.CheckedCalibrationArm`: the driver `arm`
     (`motion.arm.Arm`: q(), execute(plan), tcp_pose()), its `planner`, the pre-motion `checker`,
     `home_q` (6,) rad, `speed_fraction`, `move_to(q)` and `read_flange_pose()` -> T_base_flange."""
 
@@ -169,7 +169,7 @@ def point_at_corners(checked: CheckedArm, camera, board: BoardSpec, T_flange_cam
                      compensate: bool = True, log: Callable[[str], None] = print) -> CornerPointingResult:
     """Run the validation (see the module docstring). `camera.capture()` -> RGBDFrame;
     `corners`: ChArUco ids (default `default_corners`). The planner uses the nominal arm model;
-    with `compensate` (and an arm with `forward_kinematics`) the hover goal is corrected for the
+    with `compensate` the hover goal is corrected for the
     robot's calibrated kinematics exactly as the cycle does (`cell.backproject.compensate_goal`),
     so the error left is the hand-eye's and the board detection's; without it the factory
     calibration adds a few tenths of a mm (`reach_offset_mm` shows how much).
@@ -203,7 +203,7 @@ def point_at_corners(checked: CheckedArm, camera, board: BoardSpec, T_flange_cam
             up = approach_m if at_hover else 0.0
             try:
                 T_plan = T_hover
-                if compensate and callable(getattr(checked.arm, "forward_kinematics", None)):
+                if compensate:
                     T_plan = compensate_goal(T_hover, checked.planner.model, checked.arm, home_q)
                 T_above = T_plan.copy()
                 T_above[:3, 3] += (0.0, 0.0, approach_m)
@@ -330,7 +330,7 @@ def validate_with_devices(config, arm, camera, *, calibration_file: str | None =
     plus `calibration_file`, `table`)."""
     from calib.target import BoardSpec
     from cell.artifacts import calibration_path, load_cell_calibration
-    from cell.calibrate_sim import CheckedCalibrationArm
+    from cell.calibration_arm import CheckedCalibrationArm
     from cell.safety import plan_checker
     from motion.kinematics import ArmModel
     from motion.trajectory import TrajectoryPlanner

@@ -10,7 +10,8 @@ import pytest
 
 from calib.target import BoardSpec
 from cell.artifacts import ArtifactError
-from cell.calibrate_sim import CheckedCalibrationArm, build_calibration_cell
+from cell.calibrate_sim import build_calibration_cell
+from cell.calibration_arm import CheckedCalibrationArm
 from cell.cli import main
 from cell.config import CellConfig, Obstacle
 from cell.safety import plan_checker

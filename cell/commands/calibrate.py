@@ -187,7 +187,7 @@ def _calibrate_hardware(args: argparse.Namespace):
     from calib.report import report_dict
     from calib.routine import run_calibration
     from calib.target import BoardDetector, BoardSpec
-    from cell.calibrate_sim import CheckedCalibrationArm
+    from cell.calibration_arm import CheckedCalibrationArm
     from cell.config import load_config
     from cell.safety import plan_checker
     from motion.trajectory import TrajectoryPlanner

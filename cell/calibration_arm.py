@@ -1,0 +1,37 @@
+"""calib.routine's arm on the cell's arm: every calibration and validation move planned with
+ruckig and checked (limits, workspace, collisions) before it runs; simulation and hardware alike."""
+from __future__ import annotations
+
+import numpy as np
+
+from motion.errors import PlanRejected
+from motion.trajectory import JointGoal, TrajectoryPlanner
+
+CALIBRATION_SPEED = 0.3
+
+
+class CheckedCalibrationArm:
+    """calib.routine's arm on any `motion.arm.Arm`: every move is planned with ruckig and checked
+    (limits, workspace, collisions) before it runs. A direct move that the checks refuse is
+    retried through the home pose; if that is refused too, the PlanRejected propagates."""
+
+    def __init__(self, arm, planner: TrajectoryPlanner, checker, home_q: np.ndarray,
+                 speed_fraction: float = CALIBRATION_SPEED):
+        self.arm, self.planner, self.checker = arm, planner, checker
+        self.home_q, self.speed_fraction = np.asarray(home_q, float), speed_fraction
+
+    def move_to(self, q: np.ndarray) -> None:
+        goal = JointGoal(np.asarray(q, float), "calibration pose")
+        try:
+            plan = self.planner.plan(self.arm.q(), [goal], self.speed_fraction)
+            self.checker.check(plan)
+        except PlanRejected:
+            plan = self.planner.plan(self.arm.q(), [JointGoal(self.home_q, "via home"), goal], self.speed_fraction)
+            self.checker.check(plan)
+        self.arm.execute(plan)
+
+    def read_q(self) -> np.ndarray:
+        return self.arm.q()
+
+    def read_flange_pose(self) -> np.ndarray:
+        return self.arm.flange_pose()
