@@ -22,7 +22,6 @@ import numpy as np
 
 from motion.arm import (ArmDisconnected, ArmFault, ArmState, ArmStatus, ExecutionReport, ProtectiveStop)
 from motion.kinematics import ArmModel
-from motion.transforms import inv_T
 from motion.trajectory import Plan, TrajectoryPlanner
 from sim.world import PHYSICS_DT, SimWorld
 
@@ -109,14 +108,14 @@ class SimArm:
         return q
 
     def tcp_pose(self) -> np.ndarray:
-        """T_base_tcp from the robot's own calibrated kinematics (what getActualTCPPose reports)."""
-        self._require_connected()
-        return inv_T(self.world.T_world_base()) @ self.world.site_pose("tcp")
+        """T_base_tcp from the robot's own calibrated kinematics at the measured q (what
+        getActualTCPPose reports: it carries the encoder noise)."""
+        return self._own_kinematics.fk_tcp(self.q())
 
     def flange_pose(self) -> np.ndarray:
-        """T_base_flange from the robot's own kinematics (getActualTCPPose with a zero TCP offset)."""
-        self._require_connected()
-        return inv_T(self.world.T_world_base()) @ self.world.site_pose("flange")
+        """T_base_flange from the robot's own kinematics at the measured q (getActualTCPPose with
+        a zero TCP offset)."""
+        return self._own_kinematics.fk(self.q())
 
     def forward_kinematics(self, q: np.ndarray) -> np.ndarray:
         """T_base_tcp at q (6,) rad with the robot's own calibrated kinematics (getForwardKinematics)."""
