@@ -17,8 +17,7 @@ The weights are estimated from the data (variance components, `estimate_noise_si
 configured sigmas only start the estimate. With fixed sigmas the balance between corners and
 flange priors is whatever the configuration guessed; in the simulated cell the corners are
 good to 0.04 px and the flange poses to 1e-5 rad, and the guessed 0.3 px / 0.02 deg prior let
-each view's flange correction absorb its own board-pose error, which left the refinement
-only 1.1-1.7x better in rotation than OpenCV's closed forms instead of about 5x.
+each view's flange correction absorb its own board-pose error.
 """
 from __future__ import annotations
 
