@@ -62,8 +62,8 @@ class CheckedArm(Protocol):
 class CornerResult:
     """One corner: ChArUco id, its grid row/col, its estimated base-frame position (m), the
     measured horizontal error (mm, None when skipped or not reached), status (`measured`,
-    `skipped`, `refused`, `stopped` (the operator stopped here), `not_visited`), the reason when refused, and `reach_offset_mm`: the
-    horizontal distance between the hover goal and the TCP the arm reports (its calibrated
+    `skipped`, `refused`, `stopped` (the operator stopped here), `not_visited`), the reason
+    when refused, and `reach_offset_mm`: the horizontal distance between the hover goal and the TCP the arm reports (its calibrated
     kinematics vs the planner's nominal model; None where the arm does not report one)."""
 
     index: int
