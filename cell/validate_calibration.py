@@ -192,9 +192,10 @@ def point_at_corners(checked: CheckedArm, camera, board: BoardSpec, T_flange_cam
                                   "put it where the home view sees all of it")
         T_base_target = checked.read_flange_pose() @ T_flange_cam @ view.T_cam_target
         T_ref = checked.planner.model.fk_tcp(home_q)
+        corners_target = board.corners_target()
         for k, i in enumerate(ids):
             row, col = (int(v) for v in grid[i])
-            p_base = transform_points(T_base_target, board.corners_target()[i])[0]
+            p_base = transform_points(T_base_target, corners_target[i])[0]
             res = CornerResult(i, row, col, [float(v) for v in p_base], "not_visited")
             results.append(res)
             if stopped:
