@@ -10,22 +10,29 @@ CalibrationArm:    `move_to(q)` blocking joint move to q (6,) rad that returns w
                    setTcp([0]*6), through motion.transforms.T_from_pose_vector), never nominal FK.
                    Optional: `set_freedrive(enabled: bool)` for the manual mode.
 The capture is taken after `settle_s` at rest; the flange pose is read right after the image
-(both at rest, so their order does not matter).
+(both at rest, so their order does not matter), `FlangeSampling.samples` times one controller
+period apart and averaged. The encoder jitter of a single read (1e-5 rad per joint, about 5 um
+at the flange) moves the board in the image about as much as the corner noise of a whole view
+does; in simulation, single reads instead of the true flange poses took the refined rotation
+error from 0.0031 to 0.0081 deg (seed 0). A view whose reads spread more than the limits (the
+arm was still moving) is refused.
 """
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable, Protocol, runtime_checkable
 
 import numpy as np
 
 from calib.capture_store import CaptureView, save_capture
+from calib.consistency import mean_pose
 from calib.errors import CaptureAborted
 from calib.handeye import HandEyeResult, SolveOptions, solve_hand_eye
 from calib.poses import PoseSet
 from calib.target import BoardDetector, BoardSpec, BoardView
+from motion.transforms import rotation_angle_between
 from perception.frames import Intrinsics, RGBDFrame
 
 
@@ -41,6 +48,35 @@ class CalibrationArm(Protocol):
     def read_q(self) -> np.ndarray: ...
 
     def read_flange_pose(self) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class FlangeSampling:
+    """How a view's flange pose is read at rest: `samples` reads `period_s` apart (one RTDE
+    period: 0.002 s on e-Series, 0.008 s on CB3), averaged (chordal mean). The view is refused
+    when a read lies more than max_spread_mm / max_spread_deg from that mean."""
+
+    samples: int = 50
+    period_s: float = 0.002
+    max_spread_mm: float = 0.5
+    max_spread_deg: float = 0.1
+
+
+def read_flange_pose_at_rest(arm: CalibrationArm, sampling: FlangeSampling,
+                             sleep: Callable[[float], None]) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """(mean T_base_flange (4x4, m), mean q (6,) rad, spread mm, spread deg) over sampling.samples
+    reads; the spreads are the largest distance of a read from the mean."""
+    poses, qs = [], []
+    for k in range(max(1, sampling.samples)):
+        if k:
+            sleep(sampling.period_s)
+        poses.append(np.asarray(arm.read_flange_pose(), np.float64))
+        qs.append(np.asarray(arm.read_q(), np.float64))
+    poses_arr = np.array(poses)
+    mean = mean_pose(poses_arr)
+    spread_mm = 1000.0 * float(np.max(np.linalg.norm(poses_arr[:, :3, 3] - mean[:3, 3], axis=1)))
+    spread_deg = float(np.rad2deg(max(rotation_angle_between(T[:3, :3], mean[:3, :3]) for T in poses_arr)))
+    return mean, np.mean(qs, axis=0), spread_mm, spread_deg
 
 
 @dataclass
@@ -60,23 +96,31 @@ class RoutineResult:
     capture_dir: Path | None = None
 
 
-def _take(arm: CalibrationArm, camera: CalibrationCamera, detector: BoardDetector) -> CaptureRecord:
+def _take(arm: CalibrationArm, camera: CalibrationCamera, detector: BoardDetector, sampling: FlangeSampling,
+          sleep: Callable[[float], None]) -> CaptureRecord:
     frame = camera.capture()
-    T_base_flange = np.asarray(arm.read_flange_pose(), np.float64)
-    q = np.asarray(arm.read_q(), np.float64) if frame.q is None else frame.q
+    T_base_flange, q_mean, spread_mm, spread_deg = read_flange_pose_at_rest(arm, sampling, sleep)
+    q = q_mean if frame.q is None else frame.q
     view = detector.detect(frame.rgb, frame.intrinsics)
+    if view.accepted and (spread_mm > sampling.max_spread_mm or spread_deg > sampling.max_spread_deg):
+        view = replace(view, accepted=False, reason="arm_moving",
+                       detail=f"the flange pose changed by up to {spread_mm:.3f} mm / {spread_deg:.3f} deg over "
+                              f"{sampling.samples} reads (limits {sampling.max_spread_mm:g} mm / "
+                              f"{sampling.max_spread_deg:g} deg): the arm was not at rest; lengthen the settle time")
     return CaptureRecord(CaptureView(frame.rgb, q, T_base_flange, frame.timestamp), view, frame.intrinsics)
 
 
 def capture_pose_set(arm: CalibrationArm, camera: CalibrationCamera, detector: BoardDetector, pose_set: PoseSet, *,
-                     settle_s: float = 0.5, sleep: Callable[[float], None] = time.sleep,
+                     settle_s: float = 0.5, sampling: FlangeSampling = FlangeSampling(),
+                     sleep: Callable[[float], None] = time.sleep,
                      log: Callable[[str], None] = print) -> list[CaptureRecord]:
-    """Visit every pose of pose_set in order, wait settle_s, capture and detect."""
+    """Visit every pose of pose_set in order, wait settle_s, capture, read the flange pose at rest
+    (`sampling`) and detect."""
     records = []
     for k, q in enumerate(pose_set.q):
         arm.move_to(q)
         sleep(settle_s)
-        rec = _take(arm, camera, detector)
+        rec = _take(arm, camera, detector, sampling, sleep)
         records.append(rec)
         v = rec.board_view
         log(f"pose {k + 1}/{len(pose_set.q)}: " + (f"{v.n_corners} corners, {v.rms_px:.2f} px" if v.accepted
@@ -85,7 +129,8 @@ def capture_pose_set(arm: CalibrationArm, camera: CalibrationCamera, detector: B
 
 
 def capture_manual(arm: CalibrationArm, camera: CalibrationCamera, detector: BoardDetector, *, n_views: int = 15,
-                   min_views: int = 3, input_fn: Callable[[str], str] = input,
+                   min_views: int = 3, sampling: FlangeSampling = FlangeSampling(),
+                   sleep: Callable[[float], None] = time.sleep, input_fn: Callable[[str], str] = input,
                    log: Callable[[str], None] = print) -> list[CaptureRecord]:
     """Operator mode: the arm is put in freedrive (when it supports it); each Enter captures a
     view, `q` + Enter finishes. Stops by itself after n_views usable views. Raises
@@ -101,7 +146,7 @@ def capture_manual(arm: CalibrationArm, camera: CalibrationCamera, detector: Boa
                               "20-35 deg, turn it), hold still, press Enter to capture, q + Enter to finish: ")
             if answer.strip().lower() in ("q", "quit", "done"):
                 break
-            rec = _take(arm, camera, detector)
+            rec = _take(arm, camera, detector, sampling, sleep)
             records.append(rec)
             v = rec.board_view
             log(f"captured: {v.n_corners} corners, {v.rms_px:.2f} px" if v.accepted
@@ -126,16 +171,18 @@ def solve_records(records: list[CaptureRecord], intrinsics: Intrinsics, board: B
 def run_calibration(arm: CalibrationArm, camera: CalibrationCamera, board: BoardSpec, pose_set: PoseSet | None, *,
                     detector: BoardDetector | None = None, options: SolveOptions = SolveOptions(),
                     capture_dir: str | Path | None = None, robot_model: str = "", robot_serial: str = "",
-                    settle_s: float = 0.5, sleep: Callable[[float], None] = time.sleep,
+                    settle_s: float = 0.5, sampling: FlangeSampling = FlangeSampling(),
+                    sleep: Callable[[float], None] = time.sleep,
                     input_fn: Callable[[str], str] = input, log: Callable[[str], None] = print) -> RoutineResult:
     """Capture (automatic with pose_set, manual freedrive when pose_set is None), save the
     captures to capture_dir when given, and solve. Saving the calibration file is the caller's
     (calib.calibration_file.save_calibration), after it has shown the report."""
     detector = detector or BoardDetector(board)
     if pose_set is not None:
-        records = capture_pose_set(arm, camera, detector, pose_set, settle_s=settle_s, sleep=sleep, log=log)
+        records = capture_pose_set(arm, camera, detector, pose_set, settle_s=settle_s, sampling=sampling, sleep=sleep,
+                                   log=log)
     else:
-        records = capture_manual(arm, camera, detector, input_fn=input_fn, log=log)
+        records = capture_manual(arm, camera, detector, sampling=sampling, sleep=sleep, input_fn=input_fn, log=log)
     if not records:
         raise CaptureAborted("no view was captured; the pose set is empty")
     intrinsics = records[0].intrinsics

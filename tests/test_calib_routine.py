@@ -6,14 +6,15 @@ import numpy as np
 import pytest
 
 from calib.errors import CaptureAborted
-from calib.poses import generate_calibration_poses
+from calib.poses import PoseSet, generate_calibration_poses
 from calib.report import format_report, plot_report, report_dict, transform_error
-from calib.routine import CalibrationArm, CalibrationCamera, capture_manual, run_calibration
+from calib.routine import (CalibrationArm, CalibrationCamera, FlangeSampling, capture_manual, capture_pose_set,
+                           read_flange_pose_at_rest, run_calibration)
 from calib.synthetic import perturb_pose, reference_scene, render_board_image
 from motion.transforms import look_at
 from calib.target import BoardDetector
 from motion import ArmModel, Unreachable
-from motion.transforms import inv_T, transform_points
+from motion.transforms import inv_T, make_T, transform_points
 from perception.frames import Intrinsics, RGBDFrame
 
 SCENE = reference_scene()
@@ -101,3 +102,46 @@ def test_manual_mode_takes_a_view_per_enter_and_releases_freedrive(cell):
     assert arm.freedrive_log[0] is True and arm.freedrive_log[-1] is False
     with pytest.raises(CaptureAborted, match="only 0 usable"):
         capture_manual(arm, camera, BoardDetector(SCENE.board), input_fn=lambda p: "q", log=lambda s: None)
+
+
+def test_flange_pose_is_averaged_over_reads_at_rest(cell):
+    model, arm, camera, q0 = cell
+    arm.move_to(q0)
+    truth = model.fk(q0)
+    slept = []
+    mean, q_mean, spread_mm, spread_deg = read_flange_pose_at_rest(arm, FlangeSampling(samples=50, period_s=0.008),
+                                                                   slept.append)
+    assert slept == [0.008] * 49          # one controller period between reads
+    single = [transform_error(arm.read_flange_pose(), truth) for _ in range(50)]
+    rot, trans = transform_error(mean, truth)
+    assert trans < 0.3 * np.sqrt(np.mean([s[1] ** 2 for s in single]))      # 1/sqrt(50) = 0.14 expected
+    assert rot < 0.3 * np.sqrt(np.mean([s[0] ** 2 for s in single]))
+    assert np.allclose(q_mean, q0) and 0.05 < spread_mm < 0.5 and spread_deg < 0.1
+
+
+class DriftingArm(StandInArm):
+    """Still moving when the view is taken: every read of the flange is 0.04 mm further along x
+    (20 mm/s at the 2 ms RTDE period)."""
+
+    reads = 0
+
+    def read_flange_pose(self):
+        self.reads += 1
+        return make_T(p=[4e-5 * self.reads, 0.0, 0.0]) @ self.model.fk(self.q)
+
+
+def test_view_taken_while_the_arm_moves_is_refused_and_named(cell):
+    model, _arm, _camera, q0 = cell
+    arm = DriftingArm(model, q0, np.random.default_rng(0))
+    camera = StandInCamera(arm, np.random.default_rng(1))
+    T = model.fk(q0)
+    pose_set = PoseSet(q=np.array([q0]), T_base_flange=np.array([T]), T_base_cam=np.array([T @ SCENE.T_flange_cam]),
+                       rotation_spread_deg=np.zeros(3), travel_rad=0.0, n_candidates=1, n_unreachable=0,
+                       n_in_collision=0)
+    lines = []
+    records = capture_pose_set(arm, camera, BoardDetector(SCENE.board), pose_set, settle_s=0.0, sleep=lambda s: None,
+                               log=lines.append)
+    view = records[0].board_view
+    assert not view.accepted and view.reason == "arm_moving"
+    assert "not at rest" in view.detail and "settle time" in view.detail
+    assert "arm_moving" in lines[0]

@@ -185,7 +185,7 @@ def _calibrate_hardware(args: argparse.Namespace):
     from calib.calibration_file import save_calibration
     from calib.poses import generate_calibration_poses
     from calib.report import report_dict
-    from calib.routine import run_calibration
+    from calib.routine import FlangeSampling, run_calibration
     from calib.target import BoardDetector, BoardSpec
     from cell.calibration_arm import CheckedCalibrationArm
     from cell.config import load_config
@@ -214,6 +214,7 @@ def _calibrate_hardware(args: argparse.Namespace):
                                                q_start=arm.q(), rng=np.random.default_rng(args.seed),
                                                n_poses=args.poses)
         routine = run_calibration(checked, camera, board, poses, capture_dir=args.capture_dir,
-                                  robot_model=cfg.robot_model)
+                                  robot_model=cfg.robot_model,
+                                  sampling=FlangeSampling(period_s=1.0 / cfg.control_frequency_hz))
         save_calibration(args.out, routine.result, intr, robot_model=cfg.robot_model, board=board)
         return routine.result, report_dict(routine.result, None, intr)
