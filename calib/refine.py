@@ -4,7 +4,7 @@ reprojection error, with a robust loss, outlier-view rejection and a covariance 
 Model, per view i and corner k (pinhole after undistorting the observations):
     T_base_flange_i = measured_i (+) delta_i     (rotation right-multiplied, translation added)
     p_cam = inv(T_flange_cam) @ inv(T_base_flange_i) @ T_base_target @ p_target[k]
-    r_ik  = (project(K, p_cam) - u_ik) / sigma_px                 (2 residuals per corner)
+    r_ik  = (project(K, p_cam) - u_ik) / sigma_px_i               (2 residuals per corner)
     prior_i = (w_i / sigma_rot, dt_i / sigma_trans)              (6 residuals per view)
 The flange poses are measurements too: each view gets a small correction delta_i held by its
 prior. Without it (sigma_rot = 0), a 0.01 deg robot noise was measured to pull the rotation of
@@ -17,7 +17,11 @@ The weights are estimated from the data (variance components, `estimate_noise_si
 configured sigmas only start the estimate. With fixed sigmas the balance between corners and
 flange priors is whatever the configuration guessed; in the simulated cell the corners are
 good to 0.04 px and the flange poses to 1e-5 rad, and the guessed 0.3 px / 0.02 deg prior let
-each view's flange correction absorb its own board-pose error.
+each view's flange correction absorb its own board-pose error. The corner noise is estimated
+per view (sigma_px_i): rendered and real views differ 2-3x in corner quality (shadow edges,
+distance, blur), and a pooled sigma lets the worst views pull as hard as the best. In the
+simulated cell (`calibrate --sim`, seeds 0-7) it took the median translation error from 0.0081
+to 0.0062 mm; the rotation error stayed at 0.0015 deg.
 """
 from __future__ import annotations
 
@@ -56,6 +60,7 @@ class RefineOptions:
     max_rounds: int = 3
     min_views: int = 3
     noise_rounds: int = 4
+    per_view_corner_noise: bool = True
     min_corner_sigma_px: float = 0.005
     min_robot_rot_sigma_deg: float = 1e-4
     min_robot_trans_sigma_m: float = 5e-7
@@ -65,6 +70,7 @@ class RefineOptions:
 class RefineResult:
     """T_flange_cam, T_base_target (4x4); used: input indices kept; rejected: index -> reason;
     per_view_rms_px: index -> RMS (px) under the final model (rejected views too);
+    view_corner_sigma_px: index -> the corner noise (px, per axis) estimated for that used view;
     covariance: 12x12 over [w_X (rad), dt_X (m), w_Y (rad), dt_Y (m)] (w_X in cam axes);
     rms_px over the inlier corners."""
 
@@ -78,6 +84,7 @@ class RefineResult:
     n_residuals: int
     residuals_px: dict[int, np.ndarray] = field(default_factory=dict)
     noise: dict[str, float] = field(default_factory=dict)
+    view_corner_sigma_px: dict[int, float] = field(default_factory=dict)
 
     @property
     def rotation_std_deg(self) -> float:
@@ -107,7 +114,7 @@ class _Problem:
     """The residuals of a fixed set of views; p = [w_X, dt_X, w_Y, dt_Y, (w_i, dt_i) per view]."""
 
     def __init__(self, T_base_flange: np.ndarray, views: list[BoardView], intrinsics: Intrinsics,
-                 indices: list[int], options: RefineOptions) -> None:
+                 indices: list[int], options: RefineOptions, view_sigma_px: np.ndarray | None = None) -> None:
         self.indices = list(indices)
         self.T_bf = np.asarray(T_base_flange, np.float64)[self.indices]
         counts = [views[i].n_corners for i in indices]
@@ -115,7 +122,9 @@ class _Problem:
         self.P = np.concatenate([views[i].points_target for i in indices])
         self.uv = np.concatenate([undistorted_corners(views[i], intrinsics) for i in indices])
         self.K = intrinsics.K
-        self.sigma_px = options.corner_sigma_px
+        self.view_sigma_px = (np.full(len(indices), options.corner_sigma_px) if view_sigma_px is None
+                              else np.asarray(view_sigma_px, np.float64))
+        self.sigma_px = self.view_sigma_px[self.view_of][:, None]      # (M, 1) per corner
         self.per_view = options.robot_rot_sigma_deg > 0 and options.robot_trans_sigma_m > 0
         self.sig_rot = np.deg2rad(options.robot_rot_sigma_deg)
         self.sig_t = options.robot_trans_sigma_m
@@ -143,7 +152,7 @@ class _Problem:
         return np.stack([u, v], axis=1) - self.uv
 
     def whitened(self, p: np.ndarray, X0: np.ndarray, Y0: np.ndarray) -> np.ndarray:
-        r = self.pixel_residuals(_apply(X0, p[:6]), _apply(Y0, p[6:12]), self.flange_poses(p)).ravel() / self.sigma_px
+        r = (self.pixel_residuals(_apply(X0, p[:6]), _apply(Y0, p[6:12]), self.flange_poses(p)) / self.sigma_px).ravel()
         if not self.per_view:
             return r
         d = p[12:].reshape(-1, 6)
@@ -195,30 +204,39 @@ def _solve(problem: _Problem, X0: np.ndarray, Y0: np.ndarray, options: RefineOpt
 
 
 def estimate_noise_sigmas(problem: _Problem, p: np.ndarray, X0: np.ndarray, Y0: np.ndarray,
-                          options: RefineOptions) -> RefineOptions:
+                          options: RefineOptions) -> tuple[RefineOptions, np.ndarray]:
     """Variance-component (Helmert / Foerstner) update of the corner, flange-rotation and
     flange-translation sigmas at the solution p: each group's new variance is its weighted
     residual sum of squares over its redundancy n_g - tr(J_g N^-1 J_g^T). Returns options with
-    the three sigmas replaced (clipped to their floors); flange sigmas only when per-view
-    corrections are on."""
+    the three pooled sigmas replaced (clipped to their floors; flange sigmas only when per-view
+    corrections are on) and the (n_views,) corner sigmas (px): one per view when
+    options.per_view_corner_noise, else the pooled one repeated."""
     J = problem.jacobian(p, X0, Y0).toarray()
     f = problem.whitened(p, X0, Y0)
     Ninv = np.linalg.pinv(J.T @ J)
     leverage = np.einsum("ij,jk,ik->i", J, Ninv, J)        # diagonal of the hat matrix
     n_px = 2 * len(problem.view_of)
-    groups = {"px": slice(0, n_px)}
+
+    def scale(rows) -> float:
+        redundancy = max(float(f[rows].size - leverage[rows].sum()), 1.0)
+        return float(np.sqrt(np.sum(f[rows] ** 2) / redundancy))
+
+    px_rows = np.arange(n_px)
+    pooled = np.sqrt(np.mean(problem.view_sigma_px[problem.view_of] ** 2)) * scale(px_rows)
+    new = {"corner_sigma_px": max(float(pooled), options.min_corner_sigma_px)}
+    if options.per_view_corner_noise:
+        row_view = np.repeat(problem.view_of, 2)
+        view_sigma = np.array([problem.view_sigma_px[k] * scale(px_rows[row_view == k])
+                               for k in range(len(problem.indices))])
+    else:
+        view_sigma = np.full(len(problem.indices), new["corner_sigma_px"])
     if problem.per_view:
         n = len(problem.indices)
-        groups.update(rot=slice(n_px, n_px + 3 * n), trans=slice(n_px + 3 * n, n_px + 6 * n))
-    scale = {}
-    for name, g in groups.items():
-        redundancy = max(float(f[g].size - leverage[g].sum()), 1.0)
-        scale[name] = float(np.sqrt(np.sum(f[g] ** 2) / redundancy))
-    new = {"corner_sigma_px": max(options.corner_sigma_px * scale["px"], options.min_corner_sigma_px)}
-    if problem.per_view:
-        new["robot_rot_sigma_deg"] = max(options.robot_rot_sigma_deg * scale["rot"], options.min_robot_rot_sigma_deg)
-        new["robot_trans_sigma_m"] = max(options.robot_trans_sigma_m * scale["trans"], options.min_robot_trans_sigma_m)
-    return replace(options, **new)
+        new["robot_rot_sigma_deg"] = max(options.robot_rot_sigma_deg * scale(slice(n_px, n_px + 3 * n)),
+                                         options.min_robot_rot_sigma_deg)
+        new["robot_trans_sigma_m"] = max(options.robot_trans_sigma_m * scale(slice(n_px + 3 * n, n_px + 6 * n)),
+                                         options.min_robot_trans_sigma_m)
+    return replace(options, **new), np.maximum(view_sigma, options.min_corner_sigma_px)
 
 
 def _global_covariance(H: np.ndarray, n_views: int) -> np.ndarray:
@@ -241,14 +259,21 @@ def refine_hand_eye(T_base_flange: np.ndarray, views: list[BoardView], intrinsic
     used = list(range(len(views))) if indices is None else list(indices)
     rejected: dict[int, str] = {}
     X, Y = T_flange_cam0, T_base_target0
+    view_sigma: dict[int, float] = {}      # input index -> estimated corner sigma (px)
+
+    def problem_for(used_now: list[int]) -> _Problem:
+        sig = [view_sigma.get(i, options.corner_sigma_px) for i in used_now]
+        return _Problem(T_base_flange, views, intrinsics, used_now, options, np.array(sig))
+
     rounds = 0
     while True:
-        problem = _Problem(T_base_flange, views, intrinsics, used, options)
+        problem = problem_for(used)
         X, Y, res = _solve(problem, X, Y, options)
         for _ in range(options.noise_rounds):
             at = np.concatenate([np.zeros(12), res.x[12:]])      # the solution, linearised at (X, Y)
-            options = estimate_noise_sigmas(problem, at, X, Y, options)
-            problem = _Problem(T_base_flange, views, intrinsics, used, options)
+            options, sig = estimate_noise_sigmas(problem, at, X, Y, options)
+            view_sigma.update(zip(used, sig.tolist()))
+            problem = problem_for(used)
             X, Y, res = _solve(problem, X, Y, options)
         T_bf = problem.flange_poses(res.x)
         r_px = problem.pixel_residuals(X, Y, T_bf)
@@ -288,4 +313,5 @@ def refine_hand_eye(T_base_flange: np.ndarray, views: list[BoardView], intrinsic
     noise = {"corner_sigma_px": options.corner_sigma_px, "robot_rot_sigma_deg": options.robot_rot_sigma_deg,
              "robot_trans_sigma_m": options.robot_trans_sigma_m}
     return RefineResult(X, Y, used, rejected, per_view, covariance,
-                        float(np.sqrt(np.mean(np.sum(r_px**2, axis=1)))), int(r_px.size), residuals, noise)
+                        float(np.sqrt(np.mean(np.sum(r_px**2, axis=1)))), int(r_px.size), residuals, noise,
+                        dict(zip(used, problem.view_sigma_px.tolist())))

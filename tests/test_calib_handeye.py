@@ -191,3 +191,29 @@ def test_noise_levels_are_estimated_so_precise_data_is_weighted_as_precise():
                           options=RefineOptions())
     assert 0.035 < ref.noise["corner_sigma_px"] < 0.07
     assert ref.noise["robot_rot_sigma_deg"] < 2e-3      # configured 0.02; the data says ~1e-4
+
+
+def test_corner_noise_is_estimated_per_view_so_poor_views_weigh_less():
+    """Four of fifteen views with 10x noisier corners (a shadowed or distant view): the per-view
+    estimate finds them and weighs them down; a single pooled sigma lets them pull as hard as
+    the good views (measured: median 0.0025 deg / 0.007 mm against 0.0057 deg / 0.048 mm)."""
+    from calib.refine import RefineOptions, refine_hand_eye
+
+    errors = {True: [], False: []}
+    for seed in range(3):
+        ds = dataset(400 + seed, n=15, noise_px=0.05, robot_rot_deg=1e-4, robot_trans_m=1e-6)
+        rng = np.random.default_rng(seed)
+        views = list(ds.views)
+        for k in (1, 5, 9, 13):
+            views[k] = synthesize_view(SCENE.board, SCENE.intrinsics, ds.views[k].T_cam_target, rng, noise_px=0.5)
+        start = solve_hand_eye(views, ds.T_base_flange, SCENE.intrinsics, outline_target=SCENE.board.outline_target())
+        for per_view in (True, False):
+            ref = refine_hand_eye(ds.T_base_flange, views, SCENE.intrinsics, start.T_flange_cam, start.T_base_target,
+                                  options=RefineOptions(per_view_corner_noise=per_view))
+            errors[per_view].append(transform_error(ref.T_flange_cam, SCENE.T_flange_cam))
+            if per_view:
+                sig = ref.view_corner_sigma_px
+                assert all(0.3 < sig[k] < 0.8 for k in (1, 5, 9, 13)), sig
+                assert all(0.03 < s < 0.08 for k, s in sig.items() if k not in (1, 5, 9, 13)), sig
+    per_view, pooled = np.median(errors[True], axis=0), np.median(errors[False], axis=0)
+    assert per_view[0] < 0.8 * pooled[0] and per_view[1] < 0.8 * pooled[1], (per_view, pooled)
