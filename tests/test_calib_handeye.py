@@ -65,8 +65,9 @@ def test_refined_meets_accuracy_and_beats_best_closed_form():
     assert rows[:, 0].max() <= 0.1 and rows[:, 1].max() <= 0.5
     assert ratio[1] >= 2.0
     # Rotation alone (and so the point error, which rotation dominates at 0.4 m): with 0.25 px
-    # corners the closed forms are already close to efficient in rotation; the refinement wins
-    # by about 1.4x here, not 2x (measured, see bench/bench_handeye.py).
+    # corners and 0.01 deg flange noise the closed forms are already close to efficient in
+    # rotation; the refinement wins by 1.75x on these six sets, not 2x (1.4x before the pose
+    # sets' distance spread was widened; see bench/bench_handeye.py --regime hardware).
     assert ratio[0] >= 1.2 and ratio[2] >= 1.5
 
 
