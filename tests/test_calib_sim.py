@@ -20,9 +20,10 @@ def test_recovers_the_true_mount(sim_calibration):
     r = sim_calibration.report
     assert r["rotation_error_deg"] <= 0.05 and r["translation_error_mm"] <= 0.5
     assert r["views_used"] >= 12
-    # refined vs the best OpenCV closed form on the same views (rotation: see the issue note)
-    assert r["opencv_best_translation_error_mm"] / r["translation_error_mm"] >= 2.0
-    assert r["opencv_best_rotation_error_deg"] / r["rotation_error_deg"] >= 1.0
+    # refined vs the smallest error of any OpenCV closed form on the same views (measured on this
+    # seed: 9.6x in rotation, 12.5x in translation; over 12 seeds of 20 poses the medians are
+    # 4.3x / 4.4x and one seed in twelve misses 2x: bench/reports/handeye.md)
+    assert r["rotation_improvement"] >= 2.0 and r["translation_improvement"] >= 2.0
 
 
 def test_calibrated_mount_points_and_back_projects(sim_calibration):
