@@ -18,10 +18,10 @@ import numpy as np
 
 from calib.board_print import board_image
 from calib.calibration_file import save_calibration
-from calib.poses import generate_calibration_poses
 from calib.report import report_dict
-from calib.routine import RoutineResult, run_calibration
-from calib.target import BoardDetector, BoardSpec
+from calib.routine import FlangeSampling, RoutineResult, run_calibration
+from calib.target import BoardSpec
+from cell.calibrate_cell import calibration_pose_set
 from cell.backproject import part_point_in_base
 from cell.calibration_arm import CheckedCalibrationArm
 from cell.config import CellConfig
@@ -31,7 +31,7 @@ from cell.sim_cell import GroundTruth, build_sim_scene
 from motion.kinematics import ArmModel
 from motion.trajectory import TrajectoryPlanner
 from motion.transforms import make_T
-from sim.d455 import DESIGN_T_FLANGE_CAM, TRUE_T_FLANGE_CAM, DepthNoiseModel
+from sim.d455 import TRUE_T_FLANGE_CAM, DepthNoiseModel
 from sim.factory_calibration import default_true_arm
 from sim.rigs import board_on_table
 from sim.scenes import PAPER_SCENES
@@ -59,9 +59,10 @@ class SimCalibrationCell:
 
 
 def build_calibration_cell(config: CellConfig, board: BoardSpec, rng: np.random.Generator, seed: int,
-                           T_flange_cam_checks: np.ndarray = DESIGN_T_FLANGE_CAM) -> SimCalibrationCell:
+                           T_flange_cam_checks: np.ndarray | None = None) -> SimCalibrationCell:
     """The board (random yaw from `rng`) in front of the simulated arm at home; the checker's camera
-    body is placed with `T_flange_cam_checks` (the design values until a calibration exists)."""
+    body is placed with `T_flange_cam_checks` (default the configured design mount, until a
+    calibration exists)."""
     image = cv2.cvtColor(board_image(board, px_per_square=96, quiet_zone_squares=0.0), cv2.COLOR_GRAY2RGB)
     placement = board_on_table(image, board.squares_x * board.square_m, board.squares_y * board.square_m,
                                centre_xy=(0.02, -0.47), yaw_rad=rng.uniform(-0.3, 0.3))
@@ -76,7 +77,8 @@ def build_calibration_cell(config: CellConfig, board: BoardSpec, rng: np.random.
     sim_arm.connect()
     camera = SimCamera(world, np.random.default_rng(seed + 2), noise=DepthNoiseModel())
     camera.start()
-    checker = plan_checker(config, model, T_flange_cam_checks)
+    checker = plan_checker(config, model, config.camera_mount_design if T_flange_cam_checks is None
+                           else T_flange_cam_checks)
     arm = CheckedCalibrationArm(sim_arm, TrajectoryPlanner(model, dt=sim_arm.control_period_s), checker,
                                 config.home_q)
     return SimCalibrationCell(world, placement, model, sim_arm, camera, arm)
@@ -95,20 +97,13 @@ def calibrate_in_simulation(out_file: str | Path, seed: int = 0, config: CellCon
     """Run the whole routine in MuJoCo, save the calibration file, and report against the truth."""
     rng = np.random.default_rng(seed)
     cell = build_calibration_cell(config, board, rng, seed)
-    arm, camera, model, checker = cell.arm, cell.camera, cell.model, cell.arm.checker
+    arm, camera = cell.arm, cell.camera
     intr = camera.intrinsics
-
-    # the board's pose, roughly: one view from home through the mount's design values
-    view = BoardDetector(board).detect(camera.capture().rgb, intr)
-    if view.T_cam_target is None:
-        raise RuntimeError(f"the board is not visible from home: {view.reason} ({view.detail})")
-    T_base_target_guess = arm.read_flange_pose() @ DESIGN_T_FLANGE_CAM @ view.T_cam_target
-    poses = generate_calibration_poses(board, intr, T_base_target_guess, DESIGN_T_FLANGE_CAM, ik=model.ik,
-                                       is_collision_free=lambda q: not checker.collisions(q),
-                                       q_start=config.home_q, rng=rng, n_poses=n_poses)
-    log(f"{len(poses.q)} calibration poses, rotation spread {np.round(poses.rotation_spread_deg, 1).tolist()} deg")
+    poses = calibration_pose_set(arm, camera, board, cell.model, config.camera_mount_design, rng, n_poses, log=log)
     routine = run_calibration(arm, camera, board, poses, capture_dir=capture_dir, robot_model=config.robot_model,
-                              robot_serial="SIM-UR5E", settle_s=0.0, sleep=lambda _s: None, log=log)
+                              robot_serial="SIM-UR5E", settle_s=0.0,
+                              sampling=FlangeSampling(period_s=1.0 / config.control_frequency_hz),
+                              sleep=lambda _s: None, log=log)
     path = save_calibration(out_file, routine.result, intr, robot_model=config.robot_model, robot_serial="SIM-UR5E",
                             board=board)
     report = report_dict(routine.result, TRUE_T_FLANGE_CAM, intr)

@@ -7,7 +7,8 @@ import numpy as np
 from motion.errors import PlanRejected
 from motion.trajectory import JointGoal, TrajectoryPlanner
 
-CALIBRATION_SPEED = 0.3
+CALIBRATION_SPEED = 0.3   # fraction of the joint speed/acceleration limits, simulated cell
+HARDWARE_SPEED = 0.2      # the same on a real robot, where a person stands by the cell
 
 
 class CheckedCalibrationArm:

@@ -13,6 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
+from motion.transforms import make_T, rot_x, rot_y, rot_z
+from sim.d455 import DESIGN_T_FLANGE_CAM
 from sim.layout import DROP_Q_DEG, HOME_Q_DEG
 
 SELECTION_POLICIES = ("most_confident", "requested_class", "sweep")
@@ -53,6 +55,7 @@ class CellConfig:
     camera_serial: str = ""
     camera_resolution: tuple[int, int] = (1280, 720)
     camera_fps: int = 30
+    camera_mount_design: np.ndarray = field(default_factory=lambda: DESIGN_T_FLANGE_CAM.copy())   # T_flange_cam (CAD)
     inventory_dir: str = ""            # "" = the inventory shipped with the package
     calibration_file: str = ""         # "" = the calibration shipped for the simulated cell
     selection_policy: str = "most_confident"
@@ -99,6 +102,10 @@ table_z_mm = 0.0               # table top height in the base frame
 serial = ""                    # RealSense serial; "" = the first D455 found
 resolution = [1280, 720]
 fps = 30
+# The mount as designed (CAD): flange -> camera optical frame (OpenCV: z forward, y down), in the
+# flange frame. Calibration aims its views and checks collisions with it, then measures the true one.
+mount_xyz_mm = [12.0, -80.0, 35.0]
+mount_rpy_deg = [12.0, 0.0, 90.0]    # R = Rz(yaw) @ Ry(pitch) @ Rx(roll), fixed axes (URDF rpy)
 
 [recognition]
 inventory_dir = ""             # "" = the inventory shipped with the package
@@ -224,6 +231,12 @@ def parse_config(text: str, path: str = "<string>") -> CellConfig:
     if np.any(resolution <= 0) or np.any(resolution != np.round(resolution)):
         raw = r.get("camera", "resolution", None)
         raise r.fail("camera", "resolution", f"must be two positive integers (e.g. [1280, 720]), got {raw}")
+    mount_xyz = r.vector("camera", "mount_xyz_mm", [12.0, -80.0, 35.0], 3) / 1000
+    if not 0.001 <= np.linalg.norm(mount_xyz) <= 0.5:
+        raise r.fail("camera", "mount_xyz_mm", f"puts the camera {1000 * np.linalg.norm(mount_xyz):.3g} mm from the "
+                     "flange centre (expected 1-500 mm); the values are millimetres in the flange frame")
+    roll, pitch, yaw = np.deg2rad(r.vector("camera", "mount_rpy_deg", [12.0, 0.0, 90.0], 3))
+    mount = make_T(rot_z(yaw) @ rot_y(pitch) @ rot_x(roll), mount_xyz)
     board = dict(d.board, **data.get("board", {}))
     try:
         from calib.target import BoardSpec
@@ -252,6 +265,7 @@ def parse_config(text: str, path: str = "<string>") -> CellConfig:
         camera_serial=r.string("camera", "serial", d.camera_serial),
         camera_resolution=(int(resolution[0]), int(resolution[1])),
         camera_fps=int(r.number("camera", "fps", d.camera_fps, 1, 90)),
+        camera_mount_design=mount,
         inventory_dir=r.string("recognition", "inventory_dir", d.inventory_dir),
         calibration_file=r.string("recognition", "calibration_file", d.calibration_file),
         selection_policy=policy, requested_class=requested,

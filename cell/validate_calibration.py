@@ -21,6 +21,7 @@ from typing import Callable, Protocol, Sequence
 import numpy as np
 
 from calib.target import BoardDetector, BoardSpec
+from cell.calibration_arm import HARDWARE_SPEED
 from cell.backproject import compensate_goal, hover_pose
 from motion.errors import PlanRejected
 from motion.kinematics import Unreachable
@@ -314,9 +315,6 @@ def format_corner_table(result: CornerPointingResult) -> str:
     else:
         lines.append("corner pointing error: no corner measured")
     return "\n".join(lines)
-
-
-HARDWARE_SPEED = 0.2
 
 
 def validate_with_devices(config, arm, camera, *, calibration_file: str | None = None,

@@ -1,13 +1,20 @@
 """`caliper-cell calibrate --sim`: the whole routine in MuJoCo (camera noise on, the robot with
 its factory calibration) recovers the true mount, and the result points and back-projects."""
 import json
+from dataclasses import replace
 
+import numpy as np
 import pytest
 
 from calib.calibration_file import load_calibration
-from cell.calibrate_sim import calibrate_in_simulation
+from calib.report import transform_error
+from calib.target import BoardSpec
+from cell.calibrate_cell import calibrate_with_devices
+from cell.calibrate_sim import build_calibration_cell, calibrate_in_simulation
 from cell.cli import main
-from sim.d455 import d455_intrinsics
+from cell.config import EXAMPLE_CONFIG, CellConfig, ConfigError, parse_config
+from motion.transforms import make_T, rot_x, rot_z
+from sim.d455 import DESIGN_T_FLANGE_CAM, TRUE_T_FLANGE_CAM, d455_intrinsics
 
 
 @pytest.fixture(scope="module")
@@ -51,3 +58,29 @@ def test_report_keys_from_the_cli(tmp_path):
                 "opencv_best_rotation_error_deg", "opencv_best_translation_error_mm", "consistency_spread_mm",
                 "calibration_file"):
         assert key in keys
+
+
+def test_hardware_routine_on_the_simulated_devices_with_an_inexact_cad_mount():
+    """calibrate_with_devices is what `calibrate --config cell.toml` runs once the UR and the
+    RealSense are open; the simulated arm and camera stand in. The configured CAD mount is
+    4 mm / 2 deg off the real one: it only aims the views and places the camera for collision checks."""
+    cad = make_T(rot_x(np.deg2rad(2.0)), (0.004, 0.0, 0.0)) @ DESIGN_T_FLANGE_CAM
+    cfg = replace(CellConfig(), camera_mount_design=cad)
+    cell = build_calibration_cell(cfg, BoardSpec(), np.random.default_rng(5), 5)
+    try:
+        routine = calibrate_with_devices(cfg, cell.sim_arm, cell.camera, model=cell.model, n_poses=15, seed=5,
+                                         settle_s=0.0, sleep=lambda _s: None, log=lambda _m: None)
+    finally:
+        cell.close()
+    rot, trans = transform_error(routine.result.T_flange_cam, TRUE_T_FLANGE_CAM)
+    assert rot <= 0.05 and trans <= 0.5, (rot, trans)
+    assert len(routine.result.views_used) >= 12
+
+
+def test_cad_mount_is_configured_in_mm_and_degrees_and_metres_are_refused():
+    assert np.allclose(parse_config(EXAMPLE_CONFIG).camera_mount_design, DESIGN_T_FLANGE_CAM)
+    turned = EXAMPLE_CONFIG.replace("mount_rpy_deg = [12.0, 0.0, 90.0]", "mount_rpy_deg = [0.0, 0.0, -90.0]")
+    assert np.allclose(parse_config(turned).camera_mount_design[:3, :3], rot_z(np.deg2rad(-90.0)))
+    in_metres = EXAMPLE_CONFIG.replace("mount_xyz_mm = [12.0, -80.0, 35.0]", "mount_xyz_mm = [0.012, -0.08, 0.035]")
+    with pytest.raises(ConfigError, match=r"cell.toml:\d+: `mount_xyz_mm` puts the camera 0.0881 mm .* millimetres"):
+        parse_config(in_metres, "cell.toml")

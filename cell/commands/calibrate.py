@@ -30,7 +30,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--capture-dir", type=Path, default=None, help="also save the captures here (images + poses)")
     p.add_argument("--poses", type=int, default=20, help="automatic poses (15-25, default 20)")
     p.add_argument("--manual", action="store_true", help="with --config: freedrive + Enter instead of auto poses")
-    p.add_argument("--seed", type=int, default=0, help="with --sim: board placement and pose sampling seed")
+    p.add_argument("--seed", type=int, default=0, help="pose sampling seed (with --sim also the board placement and the noise)")
     p.add_argument("--plot", type=Path, default=None, help="write the residual plot (PNG) here")
     p.add_argument("--validate", action="store_true",
                    help="with --config or --sim: check an existing calibration by pointing the TCP at board corners")
@@ -180,41 +180,17 @@ def _hardware_devices(cfg) -> _HardwareDevices:
 
 def _calibrate_hardware(args: argparse.Namespace):
     """The routine on the UR + RealSense named in the configuration."""
-    import numpy as np
-
     from calib.calibration_file import save_calibration
-    from calib.poses import generate_calibration_poses
     from calib.report import report_dict
-    from calib.routine import FlangeSampling, run_calibration
-    from calib.target import BoardDetector, BoardSpec
-    from cell.calibration_arm import CheckedCalibrationArm
+    from calib.target import BoardSpec
+    from cell.calibrate_cell import calibrate_with_devices
     from cell.config import load_config
-    from cell.safety import plan_checker
-    from motion.trajectory import TrajectoryPlanner
-    from sim.d455 import DESIGN_T_FLANGE_CAM
 
     cfg = load_config(args.config)
-    board = BoardSpec.from_dict(cfg.board)
     devices = _hardware_devices(cfg)
-    model, arm, camera = devices.model, devices.arm, devices.camera
-    checker = plan_checker(cfg, model, DESIGN_T_FLANGE_CAM)
-    checked = CheckedCalibrationArm(arm, TrajectoryPlanner(model, dt=1.0 / cfg.control_frequency_hz), checker,
-                                    cfg.home_q, speed_fraction=0.2)
     with devices:
-        intr = camera.intrinsics
-        poses = None
-        if not args.manual:
-            view = BoardDetector(board).detect(camera.capture().rgb, intr)
-            if view.T_cam_target is None:
-                raise RuntimeError(f"the board is not visible from the current pose: {view.detail}; "
-                                   "move the arm so the camera sees the whole board, or use --manual")
-            T_base_target = arm.flange_pose() @ DESIGN_T_FLANGE_CAM @ view.T_cam_target
-            poses = generate_calibration_poses(board, intr, T_base_target, DESIGN_T_FLANGE_CAM, ik=model.ik,
-                                               is_collision_free=lambda q: not checker.collisions(q),
-                                               q_start=arm.q(), rng=np.random.default_rng(args.seed),
-                                               n_poses=args.poses)
-        routine = run_calibration(checked, camera, board, poses, capture_dir=args.capture_dir,
-                                  robot_model=cfg.robot_model,
-                                  sampling=FlangeSampling(period_s=1.0 / cfg.control_frequency_hz))
-        save_calibration(args.out, routine.result, intr, robot_model=cfg.robot_model, board=board)
-        return routine.result, report_dict(routine.result, None, intr)
+        routine = calibrate_with_devices(cfg, devices.arm, devices.camera, model=devices.model, n_poses=args.poses,
+                                         seed=args.seed, manual=args.manual, capture_dir=args.capture_dir)
+        save_calibration(args.out, routine.result, routine.intrinsics, robot_model=cfg.robot_model,
+                         board=BoardSpec.from_dict(cfg.board))
+        return routine.result, report_dict(routine.result, None, routine.intrinsics)
