@@ -28,8 +28,8 @@ def test_recovers_the_true_mount(sim_calibration):
     assert r["rotation_error_deg"] <= 0.05 and r["translation_error_mm"] <= 0.5
     assert r["views_used"] >= 12
     # refined vs the smallest error of any OpenCV closed form on the same views (measured on this
-    # seed: 9.6x in rotation, 12.5x in translation; over 12 seeds of 20 poses the medians are
-    # 4.3x / 4.4x and one seed in twelve misses 2x: bench/reports/handeye.md)
+    # seed: 8.7x in rotation, 12.8x in translation; over 12 seeds of 20 poses the medians are
+    # 5.1x / 5.1x and two seeds in rotation, one in translation miss 2x: bench/reports/handeye.md)
     assert r["rotation_improvement"] >= 2.0 and r["translation_improvement"] >= 2.0
 
 
