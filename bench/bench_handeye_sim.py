@@ -3,8 +3,10 @@ OpenCV closed forms on the same views, and the corner-pointing and back-projecti
 
 Each seed is a whole `caliper-cell calibrate --sim --seed S` run (board yaw, pose set, camera
 and encoder noise all follow the seed). "closed form" is the smallest error over the five
-OpenCV methods per metric, with ground truth; the ratios are closed form / refined. Prints a
-row per seed and the medians, and writes handeye_sim_bench.json to OUT (default /tmp).
+OpenCV methods per metric, with ground truth; the ratios are closed form / refined. The
+summary also counts against `opencv_best_method` (the one method best on both metrics against
+the limits, the report's key). Prints a row per seed and the medians, and writes
+handeye_sim_bench.json to OUT (default /tmp).
 
     python bench/bench_handeye_sim.py [--seeds 0-7] [--out DIR]
 """
@@ -52,14 +54,19 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for seed in args.seeds:
             rep = calibrate_in_simulation(Path(tmp) / f"calibration_{seed}.json", seed=seed, log=lambda _s: None).report
-            reports[seed] = {key: rep[key] for key, *_ in COLUMNS} | {"opencv_best_method": rep["opencv_best_method"]}
+            extra = ("opencv_best_method", "opencv_best_rotation_error_deg", "opencv_best_translation_error_mm")
+            reports[seed] = {key: rep[key] for key, *_ in COLUMNS} | {key: rep[key] for key in extra}
             print(row(str(seed), reports[seed]), flush=True)
     medians = {key: float(np.median([r[key] for r in reports.values()])) for key, *_ in COLUMNS}
     print("-" * len(head))
     print(row("median", medians))
-    for key, title in (("rotation_improvement", "rotation"), ("translation_improvement", "translation")):
-        hits = sum(r[key] >= 2.0 for r in reports.values())
-        print(f"{title}: refined at least 2x better than the best closed form on {hits}/{len(reports)} seeds")
+    for title, refined, cf_min, cf_best in (
+            ("rotation", "rotation_error_deg", "opencv_min_rotation_error_deg", "opencv_best_rotation_error_deg"),
+            ("translation", "translation_error_mm", "opencv_min_translation_error_mm", "opencv_best_translation_error_mm")):
+        hits = sum(r[cf_min] >= 2.0 * r[refined] for r in reports.values())
+        hits_best = sum(r[cf_best] >= 2.0 * r[refined] for r in reports.values())
+        print(f"{title}: refined at least 2x better than the smallest closed-form error on {hits}/{len(reports)} "
+              f"seeds, than the opencv_best_method's on {hits_best}/{len(reports)}")
     path = args.out / "handeye_sim_bench.json"
     path.write_text(json.dumps({"per_seed": reports, "median": medians}, indent=2))
     print(f"wrote {path}")

@@ -217,15 +217,15 @@ def estimate_noise_sigmas(problem: _Problem, p: np.ndarray, X0: np.ndarray, Y0: 
     leverage = np.einsum("ij,jk,ik->i", J, Ninv, J)        # diagonal of the hat matrix
     n_px = 2 * len(problem.view_of)
 
-    def scale(rows) -> float:
-        redundancy = max(float(f[rows].size - leverage[rows].sum()), 1.0)
-        return float(np.sqrt(np.sum(f[rows] ** 2) / redundancy))
+    def scale(rows, weights=1.0) -> float:
+        redundancy = max(float(np.size(f[rows]) - leverage[rows].sum()), 1.0)
+        return float(np.sqrt(np.sum((weights * f[rows]) ** 2) / redundancy))
 
     px_rows = np.arange(n_px)
-    pooled = np.sqrt(np.mean(problem.view_sigma_px[problem.view_of] ** 2)) * scale(px_rows)
-    new = {"corner_sigma_px": max(float(pooled), options.min_corner_sigma_px)}
+    row_view = np.repeat(problem.view_of, 2)                 # whitened rows are (u, v) per corner
+    pooled = scale(px_rows, problem.view_sigma_px[row_view])  # RMS of the raw pixel residuals
+    new = {"corner_sigma_px": max(pooled, options.min_corner_sigma_px)}
     if options.per_view_corner_noise:
-        row_view = np.repeat(problem.view_of, 2)
         view_sigma = np.array([problem.view_sigma_px[k] * scale(px_rows[row_view == k])
                                for k in range(len(problem.indices))])
     else:
