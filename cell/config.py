@@ -14,11 +14,20 @@ from pathlib import Path
 import numpy as np
 
 from motion.transforms import make_T, rot_x, rot_y, rot_z
-from sim.d455 import DESIGN_T_FLANGE_CAM
 from sim.layout import DROP_Q_DEG, HOME_Q_DEG
 
 SELECTION_POLICIES = ("most_confident", "requested_class", "sweep")
 CONTROL_FREQUENCIES_HZ = (125.0, 500.0)   # CB3 and e-Series
+# The D455 wrist bracket's CAD values (sim.d455.DESIGN_T_FLANGE_CAM is the same mount)
+DEFAULT_MOUNT_XYZ_MM = (12.0, -80.0, 35.0)
+DEFAULT_MOUNT_RPY_DEG = (12.0, 0.0, 90.0)
+
+
+def mount_from_cad(xyz_mm, rpy_deg) -> np.ndarray:
+    """T_flange_cam (4x4, m) from CAD values: translation (mm, flange frame) and fixed-axis
+    roll-pitch-yaw (deg), R = Rz(yaw) @ Ry(pitch) @ Rx(roll) (URDF rpy)."""
+    roll, pitch, yaw = np.deg2rad(np.asarray(rpy_deg, dtype=float))
+    return make_T(rot_z(yaw) @ rot_y(pitch) @ rot_x(roll), np.asarray(xyz_mm, dtype=float) / 1000.0)
 
 
 class ConfigError(ValueError):
@@ -55,7 +64,8 @@ class CellConfig:
     camera_serial: str = ""
     camera_resolution: tuple[int, int] = (1280, 720)
     camera_fps: int = 30
-    camera_mount_design: np.ndarray = field(default_factory=lambda: DESIGN_T_FLANGE_CAM.copy())   # T_flange_cam (CAD)
+    camera_mount_design: np.ndarray = field(      # T_flange_cam as designed (CAD), m
+        default_factory=lambda: mount_from_cad(DEFAULT_MOUNT_XYZ_MM, DEFAULT_MOUNT_RPY_DEG))
     inventory_dir: str = ""            # "" = the inventory shipped with the package
     calibration_file: str = ""         # "" = the calibration shipped for the simulated cell
     selection_policy: str = "most_confident"
@@ -104,8 +114,8 @@ resolution = [1280, 720]
 fps = 30
 # The mount as designed (CAD): flange -> camera optical frame (OpenCV: z forward, y down), in the
 # flange frame. Calibration aims its views and checks collisions with it, then measures the true one.
-mount_xyz_mm = [12.0, -80.0, 35.0]
-mount_rpy_deg = [12.0, 0.0, 90.0]    # R = Rz(yaw) @ Ry(pitch) @ Rx(roll), fixed axes (URDF rpy)
+mount_xyz_mm = {list(DEFAULT_MOUNT_XYZ_MM)}
+mount_rpy_deg = {list(DEFAULT_MOUNT_RPY_DEG)}    # R = Rz(yaw) @ Ry(pitch) @ Rx(roll), fixed axes (URDF rpy)
 
 [recognition]
 inventory_dir = ""             # "" = the inventory shipped with the package
@@ -231,12 +241,11 @@ def parse_config(text: str, path: str = "<string>") -> CellConfig:
     if np.any(resolution <= 0) or np.any(resolution != np.round(resolution)):
         raw = r.get("camera", "resolution", None)
         raise r.fail("camera", "resolution", f"must be two positive integers (e.g. [1280, 720]), got {raw}")
-    mount_xyz = r.vector("camera", "mount_xyz_mm", [12.0, -80.0, 35.0], 3) / 1000
-    if not 0.001 <= np.linalg.norm(mount_xyz) <= 0.5:
-        raise r.fail("camera", "mount_xyz_mm", f"puts the camera {1000 * np.linalg.norm(mount_xyz):.3g} mm from the "
+    mount_xyz_mm = r.vector("camera", "mount_xyz_mm", list(DEFAULT_MOUNT_XYZ_MM), 3)
+    if not 1.0 <= np.linalg.norm(mount_xyz_mm) <= 500.0:
+        raise r.fail("camera", "mount_xyz_mm", f"puts the camera {np.linalg.norm(mount_xyz_mm):.3g} mm from the "
                      "flange centre (expected 1-500 mm); the values are millimetres in the flange frame")
-    roll, pitch, yaw = np.deg2rad(r.vector("camera", "mount_rpy_deg", [12.0, 0.0, 90.0], 3))
-    mount = make_T(rot_z(yaw) @ rot_y(pitch) @ rot_x(roll), mount_xyz)
+    mount = mount_from_cad(mount_xyz_mm, r.vector("camera", "mount_rpy_deg", list(DEFAULT_MOUNT_RPY_DEG), 3))
     board = dict(d.board, **data.get("board", {}))
     try:
         from calib.target import BoardSpec
