@@ -20,13 +20,13 @@ arm was still moving) is refused.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Protocol, runtime_checkable
 
 import numpy as np
 
-from calib.capture_store import CaptureView, save_capture
+from calib.capture_store import CaptureView, save_capture, with_capture_refusal
 from calib.consistency import mean_pose
 from calib.errors import CaptureAborted
 from calib.handeye import HandEyeResult, SolveOptions, solve_hand_eye
@@ -65,7 +65,8 @@ class FlangeSampling:
 def read_flange_pose_at_rest(arm: CalibrationArm, sampling: FlangeSampling,
                              sleep: Callable[[float], None]) -> tuple[np.ndarray, np.ndarray, float, float]:
     """(mean T_base_flange (4x4, m), mean q (6,) rad, spread mm, spread deg) over sampling.samples
-    reads; the spreads are the largest distance of a read from the mean."""
+    reads; the spreads are the largest distance of a read from the mean. When any read is not
+    finite (NaN/inf) the pose and spreads come back NaN, for the caller to refuse the view."""
     poses, qs = [], []
     for k in range(max(1, sampling.samples)):
         if k:
@@ -73,6 +74,8 @@ def read_flange_pose_at_rest(arm: CalibrationArm, sampling: FlangeSampling,
         poses.append(np.asarray(arm.read_flange_pose(), np.float64))
         qs.append(np.asarray(arm.read_q(), np.float64))
     poses_arr = np.array(poses)
+    if not np.all(np.isfinite(poses_arr)):
+        return np.full((4, 4), np.nan), np.mean(qs, axis=0), float("nan"), float("nan")
     mean = mean_pose(poses_arr)
     spread_mm = 1000.0 * float(np.max(np.linalg.norm(poses_arr[:, :3, 3] - mean[:3, 3], axis=1)))
     spread_deg = float(np.rad2deg(max(rotation_angle_between(T[:3, :3], mean[:3, :3]) for T in poses_arr)))
@@ -96,18 +99,28 @@ class RoutineResult:
     capture_dir: Path | None = None
 
 
+def _flange_refusal(T_base_flange: np.ndarray, spread_mm: float, spread_deg: float,
+                    sampling: FlangeSampling) -> tuple[str, str] | None:
+    """(reason, detail) when the flange reads rule the view out, else None."""
+    if not np.all(np.isfinite(T_base_flange)):
+        return ("invalid_flange_pose", "the controller reported a non-finite flange pose (NaN/inf) for this view; "
+                                       "check the robot connection, the view is left out")
+    if spread_mm > sampling.max_spread_mm or spread_deg > sampling.max_spread_deg:
+        return ("arm_moving", f"the flange pose changed by up to {spread_mm:.3f} mm / {spread_deg:.3f} deg over "
+                              f"{sampling.samples} reads (limits {sampling.max_spread_mm:g} mm / "
+                              f"{sampling.max_spread_deg:g} deg): the arm was not at rest; lengthen the settle time")
+    return None
+
+
 def _take(arm: CalibrationArm, camera: CalibrationCamera, detector: BoardDetector, sampling: FlangeSampling,
           sleep: Callable[[float], None]) -> CaptureRecord:
     frame = camera.capture()
     T_base_flange, q_mean, spread_mm, spread_deg = read_flange_pose_at_rest(arm, sampling, sleep)
     q = q_mean if frame.q is None else frame.q
-    view = detector.detect(frame.rgb, frame.intrinsics)
-    if view.accepted and (spread_mm > sampling.max_spread_mm or spread_deg > sampling.max_spread_deg):
-        view = replace(view, accepted=False, reason="arm_moving",
-                       detail=f"the flange pose changed by up to {spread_mm:.3f} mm / {spread_deg:.3f} deg over "
-                              f"{sampling.samples} reads (limits {sampling.max_spread_mm:g} mm / "
-                              f"{sampling.max_spread_deg:g} deg): the arm was not at rest; lengthen the settle time")
-    return CaptureRecord(CaptureView(frame.rgb, q, T_base_flange, frame.timestamp), view, frame.intrinsics)
+    capture = CaptureView(frame.rgb, q, T_base_flange, frame.timestamp,
+                          _flange_refusal(T_base_flange, spread_mm, spread_deg, sampling))
+    view = with_capture_refusal(detector.detect(frame.rgb, frame.intrinsics), capture)
+    return CaptureRecord(capture, view, frame.intrinsics)
 
 
 def capture_pose_set(arm: CalibrationArm, camera: CalibrationCamera, detector: BoardDetector, pose_set: PoseSet, *,

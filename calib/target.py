@@ -157,7 +157,8 @@ class BoardView:
     points_target (N, 3) matching board points (m); T_cam_target 4x4 board pose (None when no pose);
     rms_px RMS reprojection error of that pose; sharpness `laplacian_sharpness` of the board region;
     accepted/reason: `reason` is a code (`no_board`, `too_few_corners`, `collinear`,
-    `pose_failed`, `high_reprojection_error`, `motion_blur`, and `arm_moving` from calib.routine)
+    `pose_failed`, `high_reprojection_error`, `motion_blur`, and from calib.routine `arm_moving`,
+    `invalid_flange_pose`)
     and `detail` a sentence;
     outlier_ids (M,) ids of detected corners dropped as outliers of the board pose (not in ids).
     """

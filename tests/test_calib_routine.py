@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 
+from calib.capture_store import solve_from_capture
 from calib.errors import CaptureAborted
 from calib.poses import PoseSet, generate_calibration_poses
 from calib.report import format_report, plot_report, report_dict, transform_error
@@ -145,3 +146,36 @@ def test_view_taken_while_the_arm_moves_is_refused_and_named(cell):
     assert not view.accepted and view.reason == "arm_moving"
     assert "not at rest" in view.detail and "settle time" in view.detail
     assert "arm_moving" in lines[0]
+
+
+class GlitchingArm(StandInArm):
+    """The controller reports a NaN flange pose for the views taken at `bad_q` (a dropped
+    RTDE packet decoded as NaN, say)."""
+
+    def __init__(self, *args, bad_q: np.ndarray) -> None:
+        super().__init__(*args)
+        self.bad_q = bad_q
+
+    def read_flange_pose(self):
+        T = super().read_flange_pose()
+        return np.full((4, 4), np.nan) if np.allclose(self.q, self.bad_q) else T
+
+
+def test_non_finite_flange_pose_refuses_that_view_and_the_rest_calibrates(tmp_path, cell):
+    model, _arm, _camera, q0 = cell
+    pose_set = generate_calibration_poses(SCENE.board, INTR, SCENE.T_base_target, SCENE.T_flange_cam, ik=model.ik,
+                                          is_collision_free=lambda q: True, q_start=q0,
+                                          rng=np.random.default_rng(2), n_poses=16, unreachable=(Unreachable,))
+    arm = GlitchingArm(model, q0, np.random.default_rng(4), bad_q=pose_set.q[3])
+    camera = StandInCamera(arm, np.random.default_rng(5))
+    out = run_calibration(arm, camera, SCENE.board, pose_set, capture_dir=tmp_path / "cap", settle_s=0.0,
+                          sleep=lambda s: None, log=lambda s: None)
+    assert out.records[3].board_view.reason == "invalid_flange_pose"
+    assert out.result.views_rejected[3].startswith("invalid_flange_pose")
+    assert 3 not in out.result.views_used and len(out.result.views_used) == 15
+    rot, trans = transform_error(out.result.T_flange_cam, SCENE.T_flange_cam)
+    assert rot < 0.1 and trans < 0.5, (rot, trans)
+    # the refusal is saved with the capture: the offline re-solve leaves the same view out
+    offline = solve_from_capture(tmp_path / "cap")
+    assert offline.result.views_rejected[3].startswith("invalid_flange_pose")
+    assert np.allclose(offline.result.T_flange_cam, out.result.T_flange_cam)
