@@ -16,6 +16,7 @@ from calib.poses import PoseSet, generate_calibration_poses
 from calib.routine import FlangeSampling, RoutineResult, run_calibration
 from calib.target import BoardDetector, BoardSpec
 from cell.calibration_arm import HARDWARE_SPEED, CheckedCalibrationArm
+from cell.safety import planning_model
 from motion.kinematics import ArmModel
 
 
@@ -48,15 +49,9 @@ def calibrate_with_devices(config, arm, camera, *, model: ArmModel | None = None
     planned and checked against the cell's geometry with the configured design camera mount
     (config.camera_mount_design); flange poses are averaged over reads one controller period
     apart. Saving the file is the caller's."""
-    from cell.safety import plan_checker
-    from motion.trajectory import TrajectoryPlanner
-    from motion.transforms import make_T
-
-    model = model or ArmModel.from_name(config.robot_model, T_flange_tcp=make_T(p=config.tcp_offset_m))
+    model = model or planning_model(config)
     board = BoardSpec.from_dict(config.board)
-    checked = CheckedCalibrationArm(arm, TrajectoryPlanner(model, dt=1.0 / config.control_frequency_hz),
-                                    plan_checker(config, model, config.camera_mount_design), config.home_q,
-                                    speed_fraction=speed_fraction)
+    checked = CheckedCalibrationArm.on_cell(arm, config, model, config.camera_mount_design, speed_fraction)
     poses = None if manual else calibration_pose_set(checked, camera, board, model, config.camera_mount_design,
                                                      np.random.default_rng(seed), n_poses, log=log)
     return run_calibration(checked, camera, board, poses, capture_dir=capture_dir, robot_model=config.robot_model,

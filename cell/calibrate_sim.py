@@ -23,13 +23,12 @@ from calib.routine import FlangeSampling, RoutineResult, run_calibration
 from calib.target import BoardSpec
 from cell.calibrate_cell import calibration_pose_set
 from cell.backproject import part_point_in_base
-from cell.calibration_arm import CheckedCalibrationArm
+from cell.calibration_arm import CALIBRATION_SPEED, CheckedCalibrationArm
 from cell.config import CellConfig
-from cell.safety import plan_checker
+from cell.safety import planning_model
 from cell.validate_calibration import point_at_corners, sim_truth_measure
 from cell.sim_cell import GroundTruth, build_sim_scene
 from motion.kinematics import ArmModel
-from motion.trajectory import TrajectoryPlanner
 from motion.transforms import make_T
 from sim.d455 import TRUE_T_FLANGE_CAM, DepthNoiseModel
 from sim.factory_calibration import default_true_arm
@@ -71,16 +70,14 @@ def build_calibration_cell(config: CellConfig, board: BoardSpec, rng: np.random.
     world = build_world(WorldSpec(arm=config.robot_model, resolution=config.camera_resolution, board=placement,
                                   true_arm=default_true_arm(nominal), T_flange_tcp=tcp))
     world.set_arm_q(config.home_q)
-    model = ArmModel.from_name(config.robot_model, T_flange_tcp=tcp)
+    model = planning_model(config)
     sim_arm = SimArm(world, model, control_period_s=1.0 / config.control_frequency_hz, encoder_noise_rad=1e-5,
                      rng=np.random.default_rng(seed + 1))
     sim_arm.connect()
     camera = SimCamera(world, np.random.default_rng(seed + 2), noise=DepthNoiseModel())
     camera.start()
-    checker = plan_checker(config, model, config.camera_mount_design if T_flange_cam_checks is None
-                           else T_flange_cam_checks)
-    arm = CheckedCalibrationArm(sim_arm, TrajectoryPlanner(model, dt=sim_arm.control_period_s), checker,
-                                config.home_q)
+    arm = CheckedCalibrationArm.on_cell(sim_arm, config, model, config.camera_mount_design
+                                        if T_flange_cam_checks is None else T_flange_cam_checks, CALIBRATION_SPEED)
     return SimCalibrationCell(world, placement, model, sim_arm, camera, arm)
 
 
@@ -119,8 +116,7 @@ def calibrate_in_simulation(out_file: str | Path, seed: int = 0, config: CellCon
 def backprojection_check(T_flange_cam: np.ndarray, config: CellConfig, seed: int) -> dict:
     """Back-project every part of a paper scene with `T_flange_cam` and compare with the truth (mm)."""
     scene = build_sim_scene(PAPER_SCENES[0], seed + 500, config)
-    model = ArmModel.from_name(config.robot_model, T_flange_tcp=make_T(p=config.tcp_offset_m))
-    arm = SimArm(scene.world, model)
+    arm = SimArm(scene.world, planning_model(config))
     arm.connect()
     camera = SimCamera(scene.world, np.random.default_rng(seed + 3), noise=DepthNoiseModel())
     camera.start()

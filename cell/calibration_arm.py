@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from cell.config import CellConfig
+from cell.safety import plan_checker
 from motion.errors import PlanRejected
+from motion.kinematics import ArmModel
 from motion.trajectory import JointGoal, TrajectoryPlanner
 
 CALIBRATION_SPEED = 0.3   # fraction of the joint speed/acceleration limits, simulated cell
@@ -20,6 +23,14 @@ class CheckedCalibrationArm:
                  speed_fraction: float = CALIBRATION_SPEED):
         self.arm, self.planner, self.checker = arm, planner, checker
         self.home_q, self.speed_fraction = np.asarray(home_q, float), speed_fraction
+
+    @classmethod
+    def on_cell(cls, arm, config: CellConfig, model: ArmModel, T_flange_cam: np.ndarray,
+                speed_fraction: float = HARDWARE_SPEED) -> "CheckedCalibrationArm":
+        """`arm` behind the cell's checks (config's workspace, table, obstacles; the camera body
+        placed with T_flange_cam), planned at the controller period, retreating via config.home_q."""
+        return cls(arm, TrajectoryPlanner(model, dt=1.0 / config.control_frequency_hz),
+                   plan_checker(config, model, T_flange_cam), config.home_q, speed_fraction=speed_fraction)
 
     def move_to(self, q: np.ndarray) -> None:
         goal = JointGoal(np.asarray(q, float), "calibration pose")

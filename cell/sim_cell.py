@@ -14,9 +14,8 @@ import numpy as np
 
 from cell.config import CellConfig
 from cell.cycle import CellDevices
-from cell.safety import plan_checker
+from cell.safety import plan_checker, planning_model
 from motion.arm_spec import load_arm_spec
-from motion.kinematics import ArmModel
 from motion.transforms import inv_T, make_T, transform_points
 from perception.frames import RGBDFrame
 from perception.geometry import backproject_mask
@@ -82,7 +81,7 @@ def sim_devices(scene: Scene, config: CellConfig, recognizer: Recognizer, T_flan
                 seed: int = 0, camera_noise: bool = True, camera_stall_after: int | None = None,
                 observer: Callable[[float], None] | None = None) -> tuple[CellDevices, SimArm, SimCamera]:
     """The cell's devices on `scene`: SimArm (nominal model for planning), SimCamera, checks."""
-    model = ArmModel.from_name(config.robot_model, T_flange_tcp=make_T(p=config.tcp_offset_m))
+    model = planning_model(config)
     arm = SimArm(scene.world, model, control_period_s=1.0 / config.control_frequency_hz,
                  encoder_noise_rad=1e-5, rng=np.random.default_rng(seed + 7), observer=observer)
     camera = SimCamera(scene.world, np.random.default_rng(seed + 11),

@@ -21,7 +21,7 @@ from typing import Callable, Protocol, Sequence
 import numpy as np
 
 from calib.target import BoardDetector, BoardSpec
-from cell.calibration_arm import HARDWARE_SPEED
+from cell.calibration_arm import HARDWARE_SPEED, CheckedCalibrationArm
 from cell.backproject import compensate_goal, hover_pose
 from motion.errors import PlanRejected
 from motion.kinematics import Unreachable
@@ -329,19 +329,13 @@ def validate_with_devices(config, arm, camera, *, calibration_file: str | None =
     plus `calibration_file`, `table`)."""
     from calib.target import BoardSpec
     from cell.artifacts import calibration_path, load_cell_calibration
-    from cell.calibration_arm import CheckedCalibrationArm
-    from cell.safety import plan_checker
-    from motion.kinematics import ArmModel
-    from motion.trajectory import TrajectoryPlanner
-    from motion.transforms import make_T
+    from cell.safety import planning_model
 
     path = calibration_path(config.calibration_file if calibration_file is None else calibration_file)
     calibration = load_cell_calibration(str(path), camera.intrinsics)
     board = BoardSpec.from_dict(config.board)
-    model = model or ArmModel.from_name(config.robot_model, T_flange_tcp=make_T(p=config.tcp_offset_m))
-    checker = plan_checker(config, model, calibration.T_flange_cam)
-    checked = CheckedCalibrationArm(arm, TrajectoryPlanner(model, dt=1.0 / config.control_frequency_hz), checker,
-                                    config.home_q, speed_fraction=speed_fraction)
+    checked = CheckedCalibrationArm.on_cell(arm, config, model or planning_model(config), calibration.T_flange_cam,
+                                            speed_fraction)
     result = point_at_corners(checked, camera, board, calibration.T_flange_cam,
                               measure or operator_measure(board, input_fn, log), corners=corners,
                               compensate=compensate, log=log)

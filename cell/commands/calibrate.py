@@ -150,12 +150,11 @@ class _HardwareDevices:
     the configured TCP offset)."""
 
     def __init__(self, cfg) -> None:
-        from motion.kinematics import ArmModel
-        from motion.transforms import make_T
+        from cell.safety import planning_model
         from motion.ur_rtde_arm import UrRtdeArm
         from perception.realsense import RealSenseCamera
 
-        self.model = ArmModel.from_name(cfg.robot_model, T_flange_tcp=make_T(p=cfg.tcp_offset_m))
+        self.model = planning_model(cfg)
         self.camera = RealSenseCamera(cfg.camera_serial, *cfg.camera_resolution, fps=cfg.camera_fps)
         self.arm = UrRtdeArm(cfg.robot_host, self.model,
                              series="e-series" if cfg.control_frequency_hz == 500 else "cb3")

@@ -35,9 +35,7 @@ def run(args: argparse.Namespace) -> int:
     from cell.cycle import CellDevices, CellRunner
     from cell.records import RunRecorder, new_run_dir
     from cell.report import write_report
-    from cell.safety import plan_checker
-    from motion.kinematics import ArmModel
-    from motion.transforms import make_T
+    from cell.safety import plan_checker, planning_model
     from perception.realsense import CameraError, RealSenseCamera
 
     try:
@@ -55,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
     except (ConfigError, ArtifactError, CameraError, ImportError) as err:
         print(f"caliper-cell run: {err}", file=sys.stderr)
         return 2
-    model = ArmModel.from_name(config.robot_model, T_flange_tcp=make_T(p=config.tcp_offset_m))
+    model = planning_model(config)
     checker = plan_checker(config, model, calibration.T_flange_cam)
     arm = UrRtdeArm(config.robot_host, model, series="e-series" if config.control_frequency_hz == 500 else "cb3",
                     checker=checker)
