@@ -17,6 +17,7 @@ import numpy as np
 
 from perception.checksums import sha256_file
 from perception.errors import BackboneError, RegistryError
+from perception.onnx_session import open_cpu_session
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -75,8 +76,6 @@ class OnnxBackbone:
 
     def __init__(self, path: str | Path, config: BackboneConfig, name: str, sha256: str | None = None,
                  threads: int | None = None, batch_size: int = 16) -> None:
-        import onnxruntime as ort
-
         self.path = Path(path)
         self.name, self.config, self.batch_size = name, config, batch_size
         if not self.path.is_file():
@@ -86,14 +85,8 @@ class OnnxBackbone:
         if sha256 is not None and sha256 != self.sha256:
             raise BackboneError(f"{self.path} has sha256 {self.sha256[:12]}..., expected {sha256[:12]}...: the file "
                                 "is not the one recorded (re-export or copy the right file)")
-        opts = ort.SessionOptions()
-        if threads:
-            opts.intra_op_num_threads = threads
-        try:
-            self.session = ort.InferenceSession(str(self.path), opts, providers=["CPUExecutionProvider"])
-        except Exception as err:
-            raise BackboneError(f"onnxruntime cannot load {self.path} ({err}); the file is corrupt or truncated, "
-                                "re-export it") from err
+        self.session = open_cpu_session(self.path, BackboneError, "the file is corrupt or truncated, re-export it",
+                                        threads)
         inp = self.session.get_inputs()[0]
         self.input_name = inp.name
         S = config.input_size

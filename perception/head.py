@@ -18,6 +18,7 @@ import numpy as np
 
 from perception.checksums import sha256_file
 from perception.errors import PerceptionError
+from perception.onnx_session import open_cpu_session
 
 HIDDEN_DIM = 512
 EMBED_DIM = 256
@@ -189,8 +190,6 @@ class OnnxHead:
     """The exported head on onnxruntime: (N, D) float32 features -> (N, 256) unit embeddings."""
 
     def __init__(self, path: str | Path, sha256: str | None = None) -> None:
-        import onnxruntime as ort
-
         self.path = Path(path)
         if not self.path.is_file():
             raise HeadError(f"head ONNX {self.path} does not exist")
@@ -198,10 +197,7 @@ class OnnxHead:
         if sha256 is not None and sha256 != self.sha256:
             raise HeadError(f"{self.path} has sha256 {self.sha256[:12]}..., expected {sha256[:12]}...: corrupted "
                             "or replaced; restore it from the inventory's source or retrain")
-        try:
-            self.session = ort.InferenceSession(str(self.path), providers=["CPUExecutionProvider"])
-        except Exception as err:
-            raise HeadError(f"onnxruntime cannot load {self.path} ({err}); the file is corrupt or truncated") from err
+        self.session = open_cpu_session(self.path, HeadError, "the file is corrupt or truncated")
         inp, out = self.session.get_inputs()[0], self.session.get_outputs()[0]
         self.input_name = inp.name
         self.in_dim, self.out_dim = inp.shape[-1], out.shape[-1]

@@ -20,6 +20,7 @@ import numpy as np
 
 from perception.errors import SegmenterError
 from perception.frames import COARSE_LABELS, Detection, RGBDFrame
+from perception.onnx_session import open_cpu_session
 from perception.segmenters import register_segmenter
 
 
@@ -88,19 +89,11 @@ class YoloSegSegmenter:
     def __init__(self, model_path: str | Path, class_names: Sequence[str] | None = None,
                  conf_thr: float = 0.25, iou_thr: float = 0.7, max_det: int = 300,
                  imgsz: int | None = None, threads: int | None = None) -> None:
-        import onnxruntime as ort
-
         path = Path(model_path)
         if not path.is_file():
             raise SegmenterError(f"YOLOv8-seg model {path} does not exist; export it with "
                                  "`yolo export model=best.pt format=onnx` and pass its path")
-        opts = ort.SessionOptions()
-        if threads:
-            opts.intra_op_num_threads = threads
-        try:
-            self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
-        except Exception as err:  # onnxruntime raises its own Fail/InvalidGraph types
-            raise SegmenterError(f"onnxruntime cannot load {path} ({err}); is it a complete ONNX export?") from err
+        self.session = open_cpu_session(path, SegmenterError, "is it a complete ONNX export?", threads)
         inputs, outputs = self.session.get_inputs(), self.session.get_outputs()
         if len(inputs) != 1 or len(outputs) < 2:
             raise SegmenterError(f"{path} has {len(inputs)} inputs / {len(outputs)} outputs; a YOLOv8-seg "
