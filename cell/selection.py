@@ -34,13 +34,16 @@ class Judgement:
 
 
 def fused_margin(rec: Recognition) -> float:
-    s = sorted(rec.scores.values(), reverse=True)
+    """Fused-score gap between the chosen class and the best other class the size left possible."""
+    s = sorted(rec.candidate_scores.values(), reverse=True)
     return float(s[0] - s[1]) if len(s) > 1 else float("inf")
 
 
 def posterior(rec: Recognition, tau: float = POSTERIOR_TAU) -> float:
-    names = list(rec.scores)
-    logits = np.array([rec.scores[n] for n in names]) / tau
+    """softmax(scores / tau) of the chosen class over the classes the size left possible."""
+    scores = rec.candidate_scores
+    names = list(scores)
+    logits = np.array([scores[n] for n in names]) / tau
     p = np.exp(logits - logits.max())
     p /= p.sum()
     return float(p[names.index(rec.fine_class)])
@@ -50,9 +53,7 @@ def size_z(rec: Recognition, profile: SizeProfile | None) -> float | None:
     """Largest |z| of the measured (major, minor) log-extents under the chosen class's profile."""
     if profile is None or rec.extents_m is None:
         return None
-    major, minor = rec.extents_m
-    return float(max(abs(np.log(major) - profile.mu_a) / profile.sigma_a,
-                     abs(np.log(minor) - profile.mu_b) / profile.sigma_b))
+    return profile.z_score(*rec.extents_m)
 
 
 def judge(recognitions: Sequence[Recognition], min_margin: float, min_posterior: float,

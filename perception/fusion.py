@@ -5,6 +5,15 @@
     L_c(d)     = ell_c(d) - log sum_{c' in C} exp ell_{c'}(d)  (0 for all c when unreliable)
     score_c(d) = s_c(d) + lambda * [m_d < theta] * L_c(d)
 
+Decisive size (ours, off in the paper's formula): with `rule_out_z` set and a reliable
+measurement, a class whose profile puts either measured log-extent more than `rule_out_z`
+standard deviations away is ruled out, whatever its appearance score or the margin, and the
+decision is the best fused score among the classes left. The paper's small lambda lets an
+appearance gap of 0.9 overrule a size that is 5 sigma off (lambda * L ~ 0.3); a part of a
+size the class never has is not that class. When every class is ruled out (a part the
+inventory does not hold, or a bad mask) none is: the decision falls back to the paper's and
+the cell's size check refuses it.
+
 Shapes: Q queries, C deployed classes, D embedding dimension.
 """
 from __future__ import annotations
@@ -24,14 +33,29 @@ LAMBDA_DEFAULT = 0.0173
 
 @dataclass(frozen=True)
 class FusionParams:
-    """theta: margin below which size evidence is added; lam: its weight (paper defaults)."""
+    """theta: margin below which size evidence is added; lam: its weight (paper defaults);
+    rule_out_z: size |z| (sigma of the class profile) beyond which a class is ruled out,
+    None for the paper's formula alone (see the module docstring)."""
 
     theta: float = THETA_DEFAULT
     lam: float = LAMBDA_DEFAULT
+    rule_out_z: float | None = None
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.theta) and np.isfinite(self.lam) and self.lam >= 0):
             raise ValueError(f"fusion needs finite theta and lambda >= 0, got theta={self.theta}, lambda={self.lam}")
+        if self.rule_out_z is not None and not (np.isfinite(self.rule_out_z) and self.rule_out_z > 0):
+            raise ValueError(f"fusion rule_out_z must be a positive number of sigma or None, got {self.rule_out_z}")
+
+    def to_dict(self) -> dict:
+        """The inventory manifest's `fusion` field."""
+        return {"theta": self.theta, "lambda": self.lam, "rule_out_z": self.rule_out_z}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "FusionParams":
+        """Inverse of to_dict; `rule_out_z` may be absent (inventories written before it: paper formula)."""
+        z = d.get("rule_out_z")
+        return cls(float(d["theta"]), float(d["lambda"]), None if z is None else float(z))
 
 
 def appearance_scores(queries: np.ndarray, pools: Sequence[np.ndarray]) -> np.ndarray:
@@ -65,6 +89,23 @@ def size_log_likelihoods(profiles: Sequence[SizeProfile], measurement: Measureme
     return np.array([p.log_likelihood(measurement.major_m, measurement.minor_m) for p in profiles])
 
 
+def size_z_scores(profiles: Sequence[SizeProfile], measurement: Measurement) -> np.ndarray | None:
+    """(C,) largest |z| of the measured (major, minor) log-extents under each class profile,
+    or None when the measurement is unreliable."""
+    if not measurement.reliable:
+        return None
+    return np.array([p.z_score(measurement.major_m, measurement.minor_m) for p in profiles])
+
+
+def size_ruled_out(z: np.ndarray | None, rule_out_z: float | None) -> np.ndarray | None:
+    """(C,) bool: classes the size rules out (z > rule_out_z), or None when nothing is ruled
+    out (rule off, no reliable size, or every class would be: see the module docstring)."""
+    if rule_out_z is None or z is None:
+        return None
+    out = np.asarray(z) > rule_out_z
+    return out if out.any() and not out.all() else None
+
+
 def normalise_log_likelihoods(ell: np.ndarray | None, n_classes: int) -> np.ndarray:
     """(C,) L_c = ell_c - logsumexp(ell) over the deployed classes (the class log-posterior
     under a uniform prior); a constant vector (zeros) when ell is None (unreliable measurement)."""
@@ -88,28 +129,43 @@ def fuse(scores: np.ndarray, L: np.ndarray, params: FusionParams = FusionParams(
     return s + params.lam * fired[:, None] * L, m, fired
 
 
+def restricted_argmax(fused: np.ndarray, ruled_out: np.ndarray | None) -> np.ndarray:
+    """(Q,) argmax of (Q, C) fused scores over the classes not ruled out ((Q, C) bool or None)."""
+    f = np.atleast_2d(np.asarray(fused, dtype=np.float64))
+    if ruled_out is None:
+        return np.argmax(f, axis=1)
+    return np.argmax(np.where(np.atleast_2d(ruled_out), -np.inf, f), axis=1)
+
+
 @dataclass(frozen=True)
 class Decision:
-    """One fused decision: class index, fused (C,) scores, appearance (C,) scores, margin, fired."""
+    """One fused decision: class index, fused (C,) scores, appearance (C,) scores, margin,
+    fired, and the (C,) bool classes the size ruled out (all False when none was)."""
 
     index: int
     fused_scores: np.ndarray
     appearance: np.ndarray
     margin: float
     fused: bool
+    ruled_out: np.ndarray
 
 
-def decide(appearance: np.ndarray, profiles: Sequence[SizeProfile], measurement: Measurement,
+def decide(appearance: np.ndarray, profiles: Sequence[SizeProfile | None], measurement: Measurement,
            params: FusionParams = FusionParams()) -> Decision:
     """Decision for one detection from its (C,) appearance scores and its measurement.
 
-    Ties in the fused score go to the lower class index (np.argmax)."""
+    A class without a size profile (enrolled without depth) makes the size evidence unusable
+    for every class (the normalisation needs all of them). Ties in the fused score go to the
+    lower class index (np.argmax)."""
     s = np.asarray(appearance, dtype=np.float64).reshape(-1)
     if len(profiles) != len(s):
         raise ValueError(f"{len(s)} appearance scores but {len(profiles)} size profiles")
-    L = normalise_log_likelihoods(size_log_likelihoods(profiles, measurement), len(s))
+    usable = all(p is not None for p in profiles)
+    L = normalise_log_likelihoods(size_log_likelihoods(profiles, measurement) if usable else None, len(s))
     fused, m, fired = fuse(s[None], L[None], params)
-    return Decision(int(np.argmax(fused[0])), fused[0], s, float(m[0]), bool(fired[0]))
+    out = size_ruled_out(size_z_scores(profiles, measurement) if usable else None, params.rule_out_z)
+    ruled_out = np.zeros(len(s), bool) if out is None else out
+    return Decision(int(restricted_argmax(fused, ruled_out)[0]), fused[0], s, float(m[0]), bool(fired[0]), ruled_out)
 
 
 @dataclass(frozen=True)

@@ -82,7 +82,7 @@ class Inventory:
             "format": FORMAT, "format_version": FORMAT_VERSION,
             "backbone": dict(backbone_identity, file=backbone_file),
             "head": head, "embedding_dim": emb_dim,
-            "fusion": {"theta": fusion.theta, "lambda": fusion.lam},
+            "fusion": fusion.to_dict(),
             "segmenter": segmenter or {"name": "depth", "kwargs": {}},
             "support": {"k": support_k, "seed": support_seed},
             "classes": [],
@@ -121,7 +121,7 @@ class Inventory:
     def _verify(self) -> None:
         m, path = self.manifest, self.root / MANIFEST
         try:
-            FusionParams(float(m["fusion"]["theta"]), float(m["fusion"]["lambda"]))
+            FusionParams.from_dict(m["fusion"])
             bb_dim, emb_dim = int(m["backbone"]["dim"]), int(m["embedding_dim"])
         except (KeyError, TypeError, ValueError) as err:
             raise InventoryError(f"{path}: field 'fusion' or 'backbone'/'embedding_dim' is malformed ({err})") from err
@@ -211,8 +211,7 @@ class Inventory:
 
     @property
     def fusion(self) -> FusionParams:
-        f = self.manifest["fusion"]
-        return FusionParams(float(f["theta"]), float(f["lambda"]))
+        return FusionParams.from_dict(self.manifest["fusion"])
 
     @property
     def embedding_dim(self) -> int:
@@ -250,8 +249,8 @@ class Inventory:
         self._banks.pop(name, None)
 
     def set_fusion(self, params: FusionParams, provenance: dict | None = None) -> None:
-        """Freeze calibrated (theta, lambda) into the manifest."""
-        self.manifest["fusion"] = {"theta": params.theta, "lambda": params.lam}
+        """Freeze calibrated (theta, lambda, rule_out_z) into the manifest."""
+        self.manifest["fusion"] = params.to_dict()
         self.manifest["provenance"]["fusion"] = dict(provenance or {}, set=_now())
         self._write_manifest()
 

@@ -17,7 +17,7 @@ from perception.embed import Embedder
 from perception.enroll import EnrollmentReport, enroll_class
 from perception.errors import BackboneError, InventoryError, PreprocessError
 from perception.frames import Detection, RGBDFrame
-from perception.fusion import appearance_scores, fuse, normalise_log_likelihoods, size_log_likelihoods
+from perception.fusion import appearance_scores, decide
 from perception.geometry import MeasureParams, Measurement, measure
 from perception.head import HeadError, OnnxHead
 from perception.inventory import Inventory
@@ -33,7 +33,8 @@ class Recognition:
     box: xyxy pixels; mask: bool H x W; detected_coarse / detection_score: the segmenter's;
     fine_class and coarse_label (the inventory category of fine_class); scores: fused per-class
     scores, appearance: the pre-fusion s_c; margin: appearance margin m_d; fused: whether size
-    evidence was added (m_d < theta); measurement: metric extents or why they are unreliable."""
+    evidence was added (m_d < theta); measurement: metric extents or why they are unreliable;
+    ruled_out: classes the decisive-size rule excluded (perception/fusion.py), never chosen."""
 
     box: np.ndarray
     mask: np.ndarray = field(repr=False)
@@ -46,10 +47,16 @@ class Recognition:
     margin: float
     fused: bool
     measurement: Measurement
+    ruled_out: tuple[str, ...] = ()
 
     @property
     def confidence(self) -> float:
         return self.scores[self.fine_class]
+
+    @property
+    def candidate_scores(self) -> dict[str, float]:
+        """Fused scores of the classes the size did not rule out (the ones the decision chose among)."""
+        return {n: v for n, v in self.scores.items() if n not in self.ruled_out}
 
     @property
     def extents_m(self) -> tuple[float, float] | None:
@@ -66,6 +73,7 @@ class Recognition:
             "coarse_label": self.coarse_label, "detected_coarse": self.detected_coarse,
             "detection_score": self.detection_score, "confidence": self.confidence,
             "margin": self.margin, "fused": self.fused, "scores": self.scores, "appearance": self.appearance,
+            "ruled_out": list(self.ruled_out),
             "extents_m": None if self.extents_m is None else list(self.extents_m),
             "unreliable_reason": self.unreliable_reason,
         }
@@ -183,18 +191,15 @@ class Recognizer:
 
     def _decide(self, frame: RGBDFrame, det: Detection, s: np.ndarray) -> Recognition:
         meas = measure(frame.depth, det.mask, frame.intrinsics, self.measure_params)
-        C = len(self.class_names)
-        ell = None if any(p is None for p in self.profiles) else size_log_likelihoods(self.profiles, meas)
-        L = normalise_log_likelihoods(ell, C)
-        fused, m, fired = fuse(s[None], L[None], self.fusion)
-        k = int(np.argmax(fused[0]))
-        name = self.class_names[k]
+        d = decide(s, self.profiles, meas, self.fusion)
+        name = self.class_names[d.index]
         return Recognition(
             box=np.asarray(det.box, np.float64), mask=det.mask, detected_coarse=det.coarse_label,
             detection_score=float(det.score), fine_class=name, coarse_label=self.inventory.coarse_of(name),
-            scores={n: float(v) for n, v in zip(self.class_names, fused[0])},
+            scores={n: float(v) for n, v in zip(self.class_names, d.fused_scores)},
             appearance={n: float(v) for n, v in zip(self.class_names, s)},
-            margin=float(m[0]), fused=bool(fired[0]), measurement=meas)
+            margin=d.margin, fused=d.fused, measurement=meas,
+            ruled_out=tuple(n for n, out in zip(self.class_names, d.ruled_out) if out))
 
     # ------------------------------------------------------------ class set
     def enroll(self, name: str, coarse: str, frames: Sequence[RGBDFrame], masks: Sequence[np.ndarray],

@@ -55,11 +55,18 @@ class SizeProfile:
                              "check the masks and that depth is valid on the part")
         return cls.from_extents(np.array(ext), sigma_floor)
 
+    def _z(self, major_m: float, minor_m: float) -> tuple[float, float]:
+        return ((np.log(major_m) - self.mu_a) / self.sigma_a, (np.log(minor_m) - self.mu_b) / self.sigma_b)
+
     def log_likelihood(self, major_m: float, minor_m: float) -> float:
         """ell_c: the paper's log-normal log-likelihood of the measured extents (metres)."""
-        za = (np.log(major_m) - self.mu_a) / self.sigma_a
-        zb = (np.log(minor_m) - self.mu_b) / self.sigma_b
+        za, zb = self._z(major_m, minor_m)
         return float(-0.5 * za * za - np.log(self.sigma_a) - 0.5 * zb * zb - np.log(self.sigma_b))
+
+    def z_score(self, major_m: float, minor_m: float) -> float:
+        """Largest |z| (sigma) of the measured (major, minor) log-extents (metres) under this profile."""
+        za, zb = self._z(major_m, minor_m)
+        return float(max(abs(za), abs(zb)))
 
     def to_dict(self) -> dict:
         return {"mu_a": self.mu_a, "sigma_a": self.sigma_a, "mu_b": self.mu_b,

@@ -130,3 +130,49 @@ def test_bad_pools_are_clear_errors():
         appearance_scores(np.ones((1, 2)), [])
     with pytest.raises(ValueError, match="support pool 0"):
         appearance_scores(np.ones((1, 2)), [np.zeros((0, 2))])
+
+
+# ---------------------------------------------------------------- decisive size (ours; off = paper)
+def _gear_profiles():
+    """gear_a about 46 mm x 40 mm across, gear_b about 61 mm x 53 mm (sigma at the floor)."""
+    return [SizeProfile.from_extents(np.array([[0.046, 0.040]])),
+            SizeProfile.from_extents(np.array([[0.061, 0.053]]))]
+
+
+def _measured(major, minor):
+    return Measurement(major, minor, True, "", 500)
+
+
+def test_decisive_size_overrules_a_confident_appearance_the_paper_formula_keeps():
+    s = np.array([0.90, 0.02])                       # gear_a looks right, gear_b's score near zero
+    meas = _measured(0.0615, 0.0535)                 # ... but it measures as gear_b: ~4.9 sigma off gear_a
+    z = _gear_profiles()[0].z_score(0.0615, 0.0535)
+    assert 4.5 < z < 5.5
+    paper = decide(s, _gear_profiles(), meas, FusionParams(theta=0.56, lam=0.0251))
+    assert paper.index == 0 and not paper.ruled_out.any()        # lambda * L ~ 0.3 < the 0.88 gap
+    rule = decide(s, _gear_profiles(), meas, FusionParams(theta=0.56, lam=0.0251, rule_out_z=4.0))
+    assert rule.index == 1 and rule.ruled_out.tolist() == [True, False]
+    np.testing.assert_allclose(rule.fused_scores, paper.fused_scores)   # scores stay the paper's
+    # the threshold is a strict bound on the chosen class's z: just above z it keeps gear_a
+    assert decide(s, _gear_profiles(), meas, FusionParams(0.56, 0.0251, rule_out_z=z + 1e-6)).index == 0
+
+
+def test_decisive_size_needs_a_reliable_size_and_never_rules_out_every_class():
+    s = np.array([0.90, 0.02])
+    p = FusionParams(theta=0.56, lam=0.0251, rule_out_z=4.0)
+    unreliable = Measurement(None, None, False, "no valid depth", 0)
+    assert decide(s, _gear_profiles(), unreliable, p).index == 0
+    huge = _measured(0.20, 0.18)                     # fits neither gear: nothing is ruled out
+    d = decide(s, _gear_profiles(), huge, p)
+    assert d.index == 0 and not d.ruled_out.any()
+    # a class without a size profile makes size unusable for all: appearance decides
+    assert decide(s, [_gear_profiles()[0], None], _measured(0.0615, 0.0535), p).index == 0
+
+
+def test_fusion_params_round_trip_and_old_manifests_read_as_paper_formula():
+    p = FusionParams(0.3, 0.02, rule_out_z=4.5)
+    assert FusionParams.from_dict(p.to_dict()) == p
+    assert FusionParams.from_dict({"theta": 0.3, "lambda": 0.02}).rule_out_z is None
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="rule_out_z"):
+            FusionParams(0.3, 0.02, rule_out_z=bad)
