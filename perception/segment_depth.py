@@ -3,7 +3,9 @@
 1. back-project valid depth (`cam`, metres), fit the table plane by RANSAC (seeded), refine by
    least squares on its inliers; 2. height of every pixel above the plane (towards the camera);
 3. pixels higher than `min_height_m` -> opening -> 8-connected components; 4. gates on pixel
-count and metric area; 5. a coarse label from the mask's shape (or a user hook).
+count and metric area; 5. each mask grown by colour into the rim that depth misses (a thin
+flange, dark parts without depth: perception/mask_grow.py), unless `colour_grow` is None;
+6. a coarse label from the mask's shape (or a user hook).
 
 Shape rule for the coarse label (documented guess, not learnt): elongation of the minimum-area
 rectangle >= `screw_elongation` -> "screw"; else solidity (area / convex hull) below
@@ -20,6 +22,7 @@ import numpy as np
 
 from perception.frames import COARSE_LABELS, Detection, RGBDFrame
 from perception.geometry import pixel_rays
+from perception.mask_grow import ColourGrowParams, grow_mask
 from perception.segmenters import register_segmenter
 
 
@@ -40,6 +43,7 @@ class DepthSegmenterParams:
     screw_elongation: float = 2.0
     gear_solidity: float = 0.88
     seed: int = 0
+    colour_grow: ColourGrowParams | None = ColourGrowParams()
 
 
 def fit_plane_ransac(points_cam: np.ndarray, tol_m: float, iters: int,
@@ -151,6 +155,7 @@ class DepthSegmenter:
         K = frame.intrinsics
         f2 = K.fx * K.fy
         dets: list[Detection] = []
+        taken = labels > 0
         for i in range(1, n_lab):
             x0, y0, w, hh, area = stats[i]
             if area < p.min_pixels:
@@ -163,13 +168,20 @@ class DepthSegmenter:
                 continue
             mask = np.zeros(frame.depth.shape, dtype=bool)
             mask[sl] = comp
+            if p.colour_grow is not None:
+                mask = grow_mask(frame.rgb, frame.depth, mask, taken & ~mask, K, p.colour_grow)
+                taken |= mask
+                ys, xs = np.nonzero(mask)
+                x0, y0, w, hh = xs.min(), ys.min(), xs.max() - xs.min() + 1, ys.max() - ys.min() + 1
+                sl = (slice(y0, y0 + hh), slice(x0, x0 + w))
+                comp = mask[sl]
             if self.coarse_classifier is not None:
                 label = self.coarse_classifier(frame.rgb[sl], comp)
                 if label not in COARSE_LABELS:
                     raise ValueError(f"coarse_classifier returned {label!r}; it must return one of {COARSE_LABELS}")
             else:
                 label = shape_coarse_label(comp, p)
-            height = float(np.nanmax(h[sl][comp]))
+            height = float(np.nanmax(np.where(comp, h[sl], np.nan)))
             score = float(min(1.0, height / (4 * p.min_height_m)))
             box = np.array([x0, y0, x0 + w, y0 + hh], dtype=np.float64)
             dets.append(Detection(box, mask, label, score))
@@ -179,5 +191,10 @@ class DepthSegmenter:
 
 @register_segmenter("depth")
 def _make_depth(**kwargs) -> DepthSegmenter:
+    """kwargs of DepthSegmenterParams as a manifest stores them: `colour_grow` false/null turns the
+    colour growth off, a dict sets its ColourGrowParams fields."""
     coarse = kwargs.pop("coarse_classifier", None)
+    if "colour_grow" in kwargs and not isinstance(kwargs["colour_grow"], ColourGrowParams):
+        grow = kwargs["colour_grow"]
+        kwargs["colour_grow"] = ColourGrowParams(**grow) if grow else None
     return DepthSegmenter(DepthSegmenterParams(**kwargs), coarse)

@@ -4,10 +4,11 @@ Masks (SAM2 is not available): a temporal-variance prior over the video marks th
 region (pixels whose colour changes while the platform turns: the part, its shadow and the
 platform's mark); inside it, the platform top is fitted as a plane (RANSAC) on each frame's
 depth and the part is the largest connected set of pixels standing more than `min_height_m`
-above it, with the depth segmenter's own height threshold and opening (perception.segment_depth),
-so profile and inference masks follow one convention (Sec. 4.4: a mask or depth bias must not
-read as a size difference; e.g. a 3 mm flange that the segmenter drops at inference must not
-count in the profile either). The size profile is the log-space mean/std (sigma floor 0.06) of the extents that
+above it, with the depth segmenter's own height threshold and opening, then grown by colour
+as the segmenter grows its masks (perception.segment_depth, perception.mask_grow), so profile
+and inference masks follow one convention (Sec. 4.4: a mask or depth bias must not read as a
+size difference; the 3 mm flange of a flange nut, at the height threshold, is recovered by the
+colour growth in both). The size profile is the log-space mean/std (sigma floor 0.06) of the extents that
 `perception.geometry.measure` gives on those masks, the same measurement as inference.
 Rendered views of an external reconstruction tool are ingested from a folder of images + masks.
 """
@@ -24,10 +25,11 @@ from perception.benchmark import layout as L
 from perception.benchmark.dataset import TurntableVideo
 from perception.frames import RGBDFrame
 from perception.geometry import MeasureParams, Measurement, measure, pixel_rays
+from perception.mask_grow import ColourGrowParams, grow_mask
 from perception.segment_depth import DepthSegmenterParams, fit_plane_ransac
 from perception.size_profile import SIGMA_FLOOR, SizeProfile
 
-ONBOARD_VERSION = 2   # 2: part masks use the depth segmenter's height threshold and opening
+ONBOARD_VERSION = 3   # 2: the depth segmenter's height threshold and opening; 3: + its colour growth
 
 
 @dataclass(frozen=True)
@@ -36,7 +38,8 @@ class TurntableMaskParams:
     is "moving" when its grey-level std over them exceeds max(floor, quantile of all stds);
     roi_dilate_px: growth of the moving region; min_height_m / open_px: part pixels stand this far
     above the platform plane, then a morphological opening (both the inference segmenter's);
-    plane_tol_m: RANSAC inlier band; seed: RANSAC sampling."""
+    plane_tol_m: RANSAC inlier band; colour_grow: the segmenter's colour growth (None: off);
+    seed: RANSAC sampling."""
 
     variance_frames: int = 60
     variance_quantile: float = 0.98
@@ -46,6 +49,7 @@ class TurntableMaskParams:
     plane_tol_m: float = 0.003
     ransac_iters: int = 150
     open_px: int = DepthSegmenterParams.open_px
+    colour_grow: ColourGrowParams | None = DepthSegmenterParams.colour_grow
     seed: int = 0
 
 
@@ -98,7 +102,10 @@ def part_mask(frame: RGBDFrame, roi: np.ndarray, params: TurntableMaskParams = T
         return np.zeros(d.shape, bool)
     big = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
     # holes (a nut's bore) stay open: the depth segmenter's masks at inference have them too
-    return lab == big
+    mask = lab == big
+    if params.colour_grow is None:
+        return mask
+    return grow_mask(frame.rgb, d, mask, np.zeros_like(mask), K, params.colour_grow)
 
 
 def fill_holes(mask: np.ndarray) -> np.ndarray:

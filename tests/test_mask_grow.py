@@ -1,0 +1,93 @@
+"""Colour growth of depth masks (perception/mask_grow.py) on analytic scenes with known truth:
+a flange below the height threshold is recovered, a shadow (same chromaticity, darker) and a
+neighbouring part are not taken, and a dark part's rim without depth is recovered."""
+import cv2
+import numpy as np
+import pytest
+
+from perception.frames import RGBDFrame
+from perception.mask_grow import ColourGrowParams, chromaticity, grow_mask
+from perception.segment_depth import DepthSegmenter, DepthSegmenterParams
+from perception.synth import SynthPart, default_intrinsics, look_down_pose, render_scene
+
+K = default_intrinsics(640, 480)
+TABLE = (170, 150, 118)     # beige, like the workcell table
+
+
+def _iou(a, b):
+    return (a & b).sum() / max((a | b).sum(), 1)
+
+
+def _frame(parts, **kw):
+    frame, ids = render_scene(K, look_down_pose(0.55), parts, table_rgb=TABLE, depth_noise_m=0.0004,
+                              rng=np.random.default_rng(0), **kw)
+    return frame, ids
+
+
+def _segment(frame, grow):
+    return DepthSegmenter(DepthSegmenterParams(colour_grow=ColourGrowParams() if grow else None)).segment(frame)
+
+
+def test_flange_below_the_height_threshold_is_recovered_by_colour():
+    red = (200, 35, 35)
+    parts = [SynthPart("box", (0.046, 0.046, 0.0015), rgb=red),          # flange, 1.5 mm < 3 mm threshold
+             SynthPart("box", (0.030, 0.030, 0.012), rgb=red)]           # hex body
+    frame, ids = _frame(parts)
+    truth = ids >= 1
+    without = _segment(frame, grow=False)
+    with_grow = _segment(frame, grow=True)
+    assert len(without) == 1 and len(with_grow) == 1
+    assert _iou(without[0].mask, truth) < 0.5                 # depth alone keeps only the body
+    assert _iou(with_grow[0].mask, truth) > 0.93
+
+
+def test_a_shadow_on_the_table_is_not_grown_into():
+    parts = [SynthPart("box", (0.030, 0.030, 0.012), xy=(0.0, 0.0), rgb=(40, 90, 200))]
+    frame, ids = _frame(parts)
+    rgb = frame.rgb.copy()
+    ys, xs = np.nonzero(ids == 1)
+    shadow = np.zeros(ids.shape, bool)
+    shadow[ys.min():ys.max() + 1, xs.max() + 1:xs.max() + 25] = True      # a cast shadow right of the part
+    rgb[shadow] = (rgb[shadow] * 0.3).astype(np.uint8)                    # darker, same chromaticity
+    dets = _segment(RGBDFrame(rgb, frame.depth, frame.intrinsics), grow=True)
+    assert len(dets) == 1
+    assert (dets[0].mask & shadow).sum() < 0.05 * shadow.sum()
+    assert _iou(dets[0].mask, ids == 1) > 0.93
+
+
+def test_dark_part_without_depth_on_its_rim_is_recovered():
+    black = (28, 28, 30)
+    parts = [SynthPart("box", (0.060, 0.020, 0.016), rgb=black)]
+    frame, ids = _frame(parts)
+    body = ids == 1
+    inner = cv2.erode(body.astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
+    depth = np.where(body & ~inner, 0.0, frame.depth).astype(np.float32)   # dropout on a 4 px rim
+    dropped = RGBDFrame(frame.rgb, depth, frame.intrinsics)
+    assert _iou(_segment(dropped, grow=False)[0].mask, body) < 0.8
+    assert _iou(_segment(dropped, grow=True)[0].mask, body) > 0.93
+
+
+def test_touching_parts_stay_apart():
+    parts = [SynthPart("box", (0.030, 0.030, 0.012), xy=(-0.0155, 0.0), rgb=(200, 35, 35)),
+             SynthPart("box", (0.030, 0.030, 0.012), xy=(0.0155, 0.0), rgb=(40, 90, 200))]
+    frame, ids = _frame(parts)
+    # the two bodies touch across a 1 mm gap; the depth segmenter may split them by height only
+    # at the gap, so grow each truth mask directly against the other
+    a, b = ids == 1, ids == 2
+    a_core = cv2.erode(a.astype(np.uint8), np.ones((7, 7), np.uint8)).astype(bool)
+    grown = grow_mask(frame.rgb, frame.depth, a_core, b, K)
+    assert not (grown & b).any()
+    assert _iou(grown, a) > 0.9
+
+
+def test_chromaticity_ignores_brightness_and_bad_surround_leaves_mask():
+    c = chromaticity(np.array([[[200, 100, 50], [100, 50, 25]]], np.uint8))
+    np.testing.assert_allclose(c[0, 0], c[0, 1], atol=0.01)
+    m = np.zeros(K.shape, bool)
+    m[100:110, 100:110] = True
+    everything_else = ~m                                   # no surface to sample around it
+    rgb = np.full(K.shape + (3,), 120, np.uint8)
+    depth = np.full(K.shape, 0.5, np.float32)
+    np.testing.assert_array_equal(grow_mask(rgb, depth, m, everything_else, K), m)
+    with pytest.raises(TypeError):
+        ColourGrowParams(nonsense=1)
