@@ -59,3 +59,13 @@ def make_crops(rgb: np.ndarray, masks: Sequence[np.ndarray], size: int,
     for i, m in enumerate(masks):
         out[i] = make_crop(rgb, m, size, fill)
     return out
+
+
+def photometric_jitter(rgb: np.ndarray, rng: np.random.Generator, gain: tuple[float, float] = (0.6, 1.3),
+                       tint: float = 0.08) -> np.ndarray:
+    """uint8 H x W x 3 copy of `rgb` as under another lamp: brightness x U(gain) and colour
+    temperature (red x (1 + t), blue x (1 - t), t ~ U(-tint, tint)), clipped to 0..255 as a
+    sensor clips. Support views taken under one light then cover a cell whose light changes."""
+    t = rng.uniform(-tint, tint)
+    scale = rng.uniform(*gain) * np.array([1.0 + t, 1.0, 1.0 - t], np.float32)
+    return np.clip(np.asarray(rgb, np.float32) * scale, 0, 255).astype(np.uint8)

@@ -24,7 +24,7 @@ from perception.benchmark.metrics import greedy_match, mask_iou_matrix
 from perception.benchmark.onboard import ClassOnboarding, load_or_onboard
 from perception.geometry import measure
 from perception.head import EpisodeConfig, OnnxHead, export_head_onnx, train_head
-from perception.preprocess import make_crop
+from perception.preprocess import make_crop, photometric_jitter
 from perception.segmenters import make_segmenter
 
 CACHE_VERSION = 1
@@ -36,7 +36,12 @@ class PipelineConfig:
     real TV1 frames per class used as head-training queries (paper: 25); rli_queries: RLI12
     instances are head-training queries too (the paper's choice; off by default because a head
     trained on RLI12 scores it perfectly and the fusion calibration on RLI12 then collapses to
-    theta = 0); episodes etc.: the head's training."""
+    theta = 0); photometric_copies: extra copies of every rendered and TV1 view under another
+    lamp (perception.preprocess.photometric_jitter, gain x photometric_gain, colour-temperature
+    tint +-photometric_tint), so the head learns, and the support banks cover, the cell's
+    lighting changes: one lighting at onboarding otherwise leaves a class unrecognisable when
+    the lamp is brighter or dimmer (tune seed 11: gear_b's own score fell from 0.97 to 0.0 at
+    0.85x its onboarding brightness); episodes etc.: the head's training."""
 
     backbone: str = "descriptor-v1"
     real_stride: int = 3
@@ -49,6 +54,9 @@ class PipelineConfig:
     seed: int = 0
     iou_thr: float = 0.5
     segmenter: str = "depth"
+    photometric_copies: int = 2
+    photometric_gain: tuple[float, float] = (0.6, 1.3)
+    photometric_tint: float = 0.08
 
     def key(self) -> str:
         return hashlib.sha256(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:12]
@@ -57,12 +65,14 @@ class PipelineConfig:
 @dataclass
 class CropSet:
     """crops (N, S, S, 3) uint8; labels (N,) class names; meas (N, 3) [major_m, minor_m, reliable]
-    (NaN when not measured); extra: per-row ints (e.g. frame index, image id)."""
+    (NaN when not measured); extra: per-row ints (e.g. frame index, image id); copy: 0 for the
+    view as captured, c >= 1 for its c-th photometric copy (same extra)."""
 
     crops: np.ndarray
     labels: np.ndarray
     meas: np.ndarray
     extra: np.ndarray
+    copy: np.ndarray
 
 
 class Pipeline:
@@ -140,25 +150,38 @@ class Pipeline:
         return out
 
     # ------------------------------------------------------------ crops
+    def _jitter_key(self, name: str) -> str:
+        cfg = self.cfg
+        jitter = (cfg.photometric_copies, cfg.photometric_gain, cfg.photometric_tint) if name in ("render", "tv1") else 0
+        return hashlib.sha256(repr(jitter).encode()).hexdigest()[:8]
+
     def crops(self, name: str, size: int, fill: tuple[int, int, int]) -> CropSet:
-        key = f"{name}_{self.ds.fingerprint}_{size}_{'-'.join(map(str, fill))}_{self.cfg.real_stride}_v{CACHE_VERSION}"
+        """Crops of one set; "render" and "tv1" views also under `photometric_copies` other lamps."""
+        cfg = self.cfg
+        key = (f"{name}_{self.ds.fingerprint}_{size}_{'-'.join(map(str, fill))}_{self.cfg.real_stride}"
+               f"_{self._jitter_key(name)}_v{CACHE_VERSION}")
         p = self.cache / "crops" / f"{key}.npz"
         if p.is_file():
             with np.load(p, allow_pickle=False) as z:
-                return CropSet(z["crops"], z["labels"], z["meas"], z["extra"])
+                return CropSet(z["crops"], z["labels"], z["meas"], z["extra"], z["copy"])
         t0 = time.perf_counter()
-        rows: list[tuple[np.ndarray, str, tuple, int]] = []
+        rows: list[tuple[np.ndarray, str, tuple, int, int]] = []
 
-        def add(rgb, mask, cls, meas=(np.nan, np.nan, 0.0), extra=0):
+        rng = np.random.default_rng([cfg.seed, 5150, sum(map(ord, name))])
+
+        def add(rgb, mask, cls, meas=(np.nan, np.nan, 0.0), extra=0, copies=0):
             try:
-                rows.append((make_crop(rgb, mask, size, fill), cls, meas, extra))
+                rows.append((make_crop(rgb, mask, size, fill), cls, meas, extra, 0))
+                for c in range(1, copies + 1):
+                    lamp = photometric_jitter(rgb, rng, cfg.photometric_gain, cfg.photometric_tint)
+                    rows.append((make_crop(lamp, mask, size, fill), cls, meas, extra, c))
             except ValueError:
                 pass  # empty or 1-pixel masks carry no appearance
         if name == "render":
             for cls in tqdm(self.ds.training, desc="crops rendered", disable=not self.progress):
                 rgbs, masks = read_view_folder(self.ds.render_folder(cls))
                 for k, (rgb, m) in enumerate(zip(rgbs, masks)):
-                    add(rgb, m, cls, extra=k)
+                    add(rgb, m, cls, extra=k, copies=cfg.photometric_copies)
         elif name == "tv1":
             ob = self.onboarding()
             for cls in tqdm(self.ds.training, desc="crops TV1", disable=not self.progress):
@@ -167,7 +190,8 @@ class Pipeline:
                     m = L.rle_decode(rle)
                     if m.any():
                         add(L.read_rgb(video.rgb_paths[k]), m, cls,
-                            (me["major_m"] or np.nan, me["minor_m"] or np.nan, float(me["reliable"])), k)
+                            (me["major_m"] or np.nan, me["minor_m"] or np.nan, float(me["reliable"])), k,
+                            copies=cfg.photometric_copies)
         elif name in ("rli", "si10"):
             tier = self.ds.tier("RLI12" if name == "rli" else "SI10")
             for rec, frame, inst in tqdm(tier, total=len(tier), desc=f"crops {tier.name}", disable=not self.progress):
@@ -188,14 +212,14 @@ class Pipeline:
                         (me[0] or np.nan, me[1] or np.nan, float(me[2])), rec.image_id)
                     if len(rows) == n0:  # keep every matched detection: an uncroppable one is a blank crop
                         rows.append((np.full((size, size, 3), fill, np.uint8), mt["cls"],
-                                     (me[0] or np.nan, me[1] or np.nan, float(me[2])), rec.image_id))
+                                     (me[0] or np.nan, me[1] or np.nan, float(me[2])), rec.image_id, 0))
         else:
             raise ValueError(f"unknown crop set {name!r}")
         cs = CropSet(np.stack([r[0] for r in rows]) if rows else np.zeros((0, size, size, 3), np.uint8),
                      np.array([r[1] for r in rows]), np.array([r[2] for r in rows], np.float64).reshape(-1, 3),
-                     np.array([r[3] for r in rows], np.int64))
+                     np.array([r[3] for r in rows], np.int64), np.array([r[4] for r in rows], np.int64))
         p.parent.mkdir(parents=True, exist_ok=True)
-        np.savez(p, crops=cs.crops, labels=cs.labels, meas=cs.meas, extra=cs.extra)
+        np.savez(p, crops=cs.crops, labels=cs.labels, meas=cs.meas, extra=cs.extra, copy=cs.copy)
         self._timed("crops", t0)
         return cs
 
@@ -203,7 +227,8 @@ class Pipeline:
     def features(self, name: str, backbone: str | None = None) -> tuple[np.ndarray, CropSet]:
         bb = self.backbone(backbone)
         cs = self.crops(name, bb.config.input_size, tuple(bb.config.fill))
-        p = self.cache / "features" / f"{name}_{self.ds.fingerprint}_{bb.name}_{bb.identity['sha256'][:12]}_{self.cfg.real_stride}.npy"
+        p = self.cache / "features" / (f"{name}_{self.ds.fingerprint}_{bb.name}_{bb.identity['sha256'][:12]}_"
+                                       f"{self.cfg.real_stride}_{self._jitter_key(name)}.npy")
         if p.is_file():
             return np.load(p, allow_pickle=False), cs
         t0 = time.perf_counter()
@@ -246,7 +271,8 @@ class Pipeline:
         ep = EpisodeConfig(k_shot=k, n_way=self.cfg.n_way, n_query=self.cfg.n_query,
                            episodes=episodes or self.cfg.episodes, tau=self.cfg.tau, seed=self.cfg.seed)
         key = hashlib.sha256(json.dumps([asdict(ep), method, bb.identity["sha256"], use_rli, self.ds.fingerprint,
-                                         self.cfg.n_tv1_queries, self.cfg.real_stride]).encode()).hexdigest()[:12]
+                                         self.cfg.n_tv1_queries, self.cfg.real_stride,
+                                         self._jitter_key("tv1")]).encode()).hexdigest()[:12]
         p = self.cache / "heads" / f"{method}_{bb.name}_k{k}_{key}.onnx"
         if not p.is_file():
             sf, sl, qf, ql = self.head_training_data(backbone, use_rli)
