@@ -12,9 +12,22 @@ DEFAULT_INVENTORY_DIR = Path(__file__).resolve().parents[1] / "data" / "default_
 def register_eval(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("eval", help="regenerate the paper's tables from the benchmark tiers on disk",
                        description="Evaluate CALIPER and its baselines on a benchmark folder (LAYOUT.md): Tables 1-5, "
-                                   "interference, separability, localisation recall, domain gap; Markdown + JSON + PNG.")
-    p.add_argument("--tiers", type=Path, default=None, help="benchmark folder (default runs/benchmark[_quick]/tiers)")
-    p.add_argument("--out", type=Path, default=None, help="output folder (default runs/benchmark[_quick]/eval)")
+                                   "interference, separability, localisation recall, domain gap, and end-to-end "
+                                   "accuracy of the K=10 recognizer (its own segmenter on the Test images, missed "
+                                   "parts counted wrong) beside its accuracy on ground-truth masks, per class worst "
+                                   "first; Markdown + JSON + PNG. With --endtoend-only: only the end-to-end scoring "
+                                   "of one inventory on one Test tier.")
+    p.add_argument("--tiers", type=Path, default=None,
+                   help="benchmark folder (default runs/benchmark[_quick]/tiers); with --endtoend-only a folder "
+                        "holding Test/ or the Test folder itself")
+    p.add_argument("--out", type=Path, default=None,
+                   help="output folder (default runs/benchmark[_quick]/eval); with --endtoend-only, where to write "
+                        "endtoend.md and endtoend.json (default: print only)")
+    p.add_argument("--endtoend-only", action="store_true",
+                   help="score one inventory end to end on the Test tier of --tiers, nothing else "
+                        "(--seed and --backbone do not apply: the inventory fixes them)")
+    p.add_argument("--inventory", type=Path, default=None,
+                   help="with --endtoend-only: the inventory directory to score (default: the shipped one)")
     p.add_argument("--quick", action="store_true", help="few draws and episodes (tests, smoke runs)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--backbone", default=None, help="backbone name (default: chosen on RLI12 among the offline ones)")
@@ -31,6 +44,11 @@ def eval_main(args: argparse.Namespace) -> int:
     from perception.benchmark.layout import LayoutError, write_json
     from perception.benchmark.run import run_benchmark
 
+    if args.endtoend_only:
+        return endtoend_main(args)
+    if args.inventory is not None:
+        raise SystemExit("caliper-cell eval: --inventory goes with --endtoend-only (the full evaluation scores the "
+                         "K=10 inventory it builds from the tiers)")
     tiers = args.tiers or _default_root(args.quick) / "tiers"
     out = args.out or _default_root(args.quick) / "eval"
     command = "caliper-cell eval" + (" --quick" if args.quick else "") + f" --tiers {shlex.quote(str(tiers))} " \
@@ -44,7 +62,39 @@ def eval_main(args: argparse.Namespace) -> int:
         write_json(args.report, js)
     s = js["summary"]
     print(f"loc recall {100 * s['loc_recall']:.1f}%  18-class K={s['k_max']} {100 * s['overall_k10']:.1f}%  "
-          f"Unseen2 {100 * s['unseen2_nofusion_k10']:.1f}% -> {100 * s['unseen2_k10']:.1f}% with fusion  -> {out}/benchmark.md")
+          f"Unseen2 {100 * s['unseen2_nofusion_k10']:.1f}% -> {100 * s['unseen2_k10']:.1f}% with fusion  "
+          f"end to end {100 * s['endtoend_overall_k10']:.1f}% (worst {s['endtoend_min_class_name_k10']} "
+          f"{100 * s['endtoend_min_class_k10']:.1f}%)  -> {out}/benchmark.md")
+    return 0
+
+
+def endtoend_main(args: argparse.Namespace) -> int:
+    """`caliper-cell eval --endtoend-only`: one inventory, one Test tier; prints the table."""
+    from perception.benchmark.endtoend import open_test_tier, score_endtoend
+    from perception.benchmark.layout import LayoutError, write_json
+    from perception.benchmark.report import endtoend_markdown, endtoend_summary
+    from perception.errors import InventoryError
+    from perception.recognizer import Recognizer
+
+    tiers = args.tiers or _default_root(args.quick) / "tiers"
+    try:
+        tier = open_test_tier(tiers)
+        rec = Recognizer.load(args.inventory) if args.inventory else Recognizer.default()
+    except (LayoutError, InventoryError) as err:
+        raise SystemExit(f"caliper-cell eval --endtoend-only: {err}") from err
+    result = score_endtoend(rec, tier, progress=not args.no_progress)
+    e2e = result.summary()
+    inventory = str(args.inventory or "shipped (perception/data/default_inventory)")
+    js = {"summary": dict(endtoend_summary(e2e), inventory=inventory, tier=str(tier.dir)),
+          "endtoend": e2e, "records": result.to_dict()["records"]}
+    md = "\n".join([f"# End-to-end recognition: {tier.dir}", "", f"Inventory: {inventory}", ""] + endtoend_markdown(e2e))
+    print(md)
+    if args.out:
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "endtoend.md").write_text(md)
+        write_json(args.out / "endtoend.json", js)
+    if args.report:
+        write_json(args.report, js)
     return 0
 
 

@@ -66,6 +66,40 @@ class Tables:
         return out
 
 
+def endtoend_summary(e2e: dict) -> dict:
+    """The summary keys of end-to-end scores (endtoend.EndToEndResult.summary). The `_k10`
+    names are the paper's support budget; `endtoend_support_k` is the budget actually used."""
+    worst = e2e["per_class"][0] if e2e["per_class"] else {"class": None, "accuracy": float("nan")}
+    return {"endtoend_overall_k10": e2e["overall"], "endtoend_min_class_k10": worst["accuracy"],
+            "endtoend_min_class_name_k10": worst["class"], "endtoend_unseen2_k10": e2e["unseen2"]["accuracy"],
+            "endtoend_localisation_recall": e2e["localisation_recall"],
+            "endtoend_gt_mask_overall_k10": e2e["gt_mask_overall"], "endtoend_support_k": e2e["support_k"]}
+
+
+def endtoend_markdown(e2e: dict, title: str = "End-to-end recognition") -> list[str]:
+    """Markdown lines: overall end-to-end vs ground-truth-mask accuracy, localisation recall,
+    Unseen2, and the per-class table worst class first."""
+    u2 = e2e["unseen2"]
+    k = e2e.get("support_k")
+    md = [f"## {title}{f' (K={k})' if k else ''}", "",
+          "The recognizer's own segmenter and measurement on every Test image; each ground-truth instance takes "
+          "the recognition of largest mask IoU >= 0.5 (greedy by IoU, one recognition per instance); a missed "
+          "instance counts wrong. GT mask: the same recognizer on the annotated masks of the same images.", "",
+          f"End to end **{_pct(e2e['overall'])}%** vs GT mask {_pct(e2e['gt_mask_overall'])}% over "
+          f"{e2e['n_instances']} instances in {e2e['n_images']} images; localisation recall "
+          f"{_pct(e2e['localisation_recall'])}% ({e2e['n_matched']}/{e2e['n_instances']}); recognitions matching "
+          f"no instance: {e2e['n_unmatched']} of {e2e['n_recognitions']}.  ",
+          f"Unseen2 ({', '.join(u2['classes']) or 'none'}): end to end {_pct(u2['accuracy'])}% vs GT mask "
+          f"{_pct(u2['gt_mask_accuracy'])}% (n = {u2['n']}, localisation {_pct(u2['localisation_recall'])}%)."]
+    if e2e.get("unknown_classes"):
+        md.append(f"Classes of the tier the inventory does not hold (always wrong): {', '.join(e2e['unknown_classes'])}.")
+    md += ["", "| class | n | end-to-end acc % | GT-mask acc % | most common confusion |", "|---|---|---|---|---|"]
+    for row in e2e["per_class"]:
+        top = "-" if row["top_confusion"] is None else "{} ({}/{})".format(*row["top_confusion"], row["n"])
+        md.append(f"| {row['class']} | {row['n']} | {_pct(row['accuracy'])} | {_pct(row['gt_mask_accuracy'])} | {top} |")
+    return md + [""]
+
+
 def build_report(res: dict, t: Tables, extra: dict, command: str, seed: int, quick: bool) -> tuple[str, dict]:
     """(Markdown text, JSON dict with `summary`) of an evaluation."""
     ks, kmax = t.ks, max(t.ks)
@@ -77,6 +111,8 @@ def build_report(res: dict, t: Tables, extra: dict, command: str, seed: int, qui
     md += ["## Localisation", "", f"Greedy class-agnostic IoU >= 0.5 matching: recall **{_pct(loc)}%** "
            f"({det['n_matched']}/{det['n_gt']}); detections {det['n_det']}; false detections per empty BV2 frame: "
            f"{extra['bv2']['per_frame']:.2f}.", ""]
+    if "endtoend" in res:
+        md += endtoend_markdown(res["endtoend"])
     head = "| Method | " + " | ".join(f"K={k}" for k in ks) + " |"
     sep = "|---" * (len(ks) + 1) + "|"
     md += ["## Table 1: 16-class closed set (accuracy %, matched detections)", "", head, sep]
@@ -172,6 +208,8 @@ def build_report(res: dict, t: Tables, extra: dict, command: str, seed: int, qui
         "closed16_k10": t.acc("caliper", kmax, "16_fused"),
         "k_max": kmax, "command": command, "seed": seed, "quick": quick,
     }
+    if "endtoend" in res:
+        summary.update(endtoend_summary(res["endtoend"]))
     md += ["", "## Summary", "", "| key | value |", "|---|---|"]
     md += [f"| {k} | {v:.4f} |" if isinstance(v, float) else f"| {k} | {v} |" for k, v in summary.items()]
     md += ["", f"Scale degeneracy check: Unseen2 without fusion at K={kmax} is {_pct(u2_nf)}% "
@@ -188,6 +226,8 @@ def build_report(res: dict, t: Tables, extra: dict, command: str, seed: int, qui
         "fusion": res["fusion"], "onboarding": res["onboarding"], "probe_profiles": res["probe_profiles"],
         "localisation": {"recall": loc, **{k: det[k] for k in ("n_gt", "n_det", "n_matched")}, "bv2": extra["bv2"]},
     }
+    if "endtoend" in res:
+        tables["endtoend"] = res["endtoend"]
     return "\n".join(md) + "\n", {"summary": summary, "tables": tables, "timing_s": extra.get("timing_s", {}),
                                   "backbone_selection": extra.get("backbone_selection")}
 
