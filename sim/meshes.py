@@ -218,3 +218,197 @@ def most_stable_rest(mesh: Mesh, com: np.ndarray, prefer_normal: Sequence[float]
         raise MeshError("no stable resting face found on the convex hull")
     height, _, n = best
     return RestPose(rotation_between(n, [0.0, 0.0, -1.0]), height, n)
+
+
+@dataclass(frozen=True)
+class StableRest:
+    """One stable way a rigid solid rests on a horizontal plane, up to yaw and the solid's symmetries.
+
+    `R_rest_mesh` (3,3) rotates mesh-frame vectors into a frame with +z up whose table plane is
+    z = -`height` below the centre of mass (m); its representative support face is the member of
+    `normals_mesh` closest to the preferred normal. `normals_mesh` (k, 3) holds the outward
+    normals (mesh frame) of every convex-hull face of the class (symmetric copies: resting on any
+    of them is this rest turned about the vertical). `tip_deg` is the stability margin: the
+    smallest tilt of the table (or the smallest rotation about a support edge) that tips the
+    solid into a different rest, ignoring sliding (90 when no edge leads elsewhere).
+    `probability` is the quasi-static probability of ending here when released at a uniformly
+    random orientation just above the plane: the solid angle of the hull faces (seen from the com)
+    whose roll-down ends in this rest, over 4 pi, with the mass of rests below the margin handed
+    on to where they tip.
+    """
+
+    R_rest_mesh: np.ndarray
+    height: float
+    normals_mesh: np.ndarray
+    tip_deg: float
+    probability: float
+
+
+def _congruent_about_z(va: np.ndarray, vb: np.ndarray, tol: float) -> bool:
+    """True when point sets va, vb (N, 3) coincide after some rotation of va about the z axis."""
+    if va.shape != vb.shape:
+        return False
+    ra, rb = np.hypot(va[:, 0], va[:, 1]), np.hypot(vb[:, 0], vb[:, 1])
+    if not (np.allclose(np.sort(va[:, 2]), np.sort(vb[:, 2]), atol=tol)
+            and np.allclose(np.sort(ra), np.sort(rb), atol=tol)):
+        return False
+    from scipy.spatial import cKDTree
+
+    i = int(np.argmax(ra + 1e-3 * va[:, 2]))
+    cand = np.flatnonzero((np.abs(vb[:, 2] - va[i, 2]) < tol) & (np.abs(rb - ra[i]) < tol))
+    tree = cKDTree(vb)
+    for j in cand:
+        th = np.arctan2(vb[j, 1], vb[j, 0]) - np.arctan2(va[i, 1], va[i, 0])
+        c, s = np.cos(th), np.sin(th)
+        rot = va @ np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+        if tree.query(rot, distance_upper_bound=tol)[0].max() < tol:
+            return True
+    return False
+
+
+def _solid_angles(pts: np.ndarray, simplices: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """Solid angle (sr) each triangle subtends at `centre` (Van Oosterom & Strackee)."""
+    a, b, c = (pts[simplices[:, k]] - centre for k in range(3))
+    la, lb, lc = (np.linalg.norm(x, axis=1) for x in (a, b, c))
+    num = np.abs(np.einsum("ij,ij->i", a, np.cross(b, c)))
+    den = (la * lb * lc + np.einsum("ij,ij->i", a, b) * lc + np.einsum("ij,ij->i", a, c) * lb
+           + np.einsum("ij,ij->i", b, c) * la)
+    return 2.0 * np.arctan2(num, den)
+
+
+def stable_rests(mesh: Mesh, com: np.ndarray, min_tip_deg: float = 0.0,
+                 prefer_normal: Sequence[float] = (0.0, 0.0, -1.0)) -> tuple[StableRest, ...]:
+    """Every distinct stable resting pose of the solid bounded by `mesh` (com `com`, mesh frame, m)
+    on a horizontal plane whose stability margin is at least `min_tip_deg`, lowest com first.
+
+    The solid rests on a face of its convex hull (as MuJoCo collides it). A face is stable when
+    the com projects inside it by more than 0.1 % of the part size (most_stable_rest's test); an
+    unstable face tips over the support edge nearest the com's projection onto the face across
+    it, and so on until a stable face (the quasi-static roll-down that gives `probability`).
+    Stable faces that a rotation about the vertical maps onto each other (the part's symmetries)
+    form one rest. Rests whose margin `tip_deg` is below `min_tip_deg` (e.g. a gear balanced on
+    its teeth) are left out and their probability goes where they tip. Equal heights are ordered
+    by probability. See StableRest for the fields.
+    """
+    pts = np.asarray(mesh.vertices, dtype=np.float64)
+    com = np.asarray(com, dtype=np.float64)
+    try:
+        hull = ConvexHull(pts)
+    except QhullError as err:
+        raise MeshError("cannot take the convex hull of the mesh; is it flat or degenerate?") from err
+    size = float(np.ptp(pts, axis=0).max())
+    tol = 1e-6 * size
+    eq, simp, nbr = hull.equations, hull.simplices, hull.neighbors
+    key = np.round(np.c_[eq[:, :3], eq[:, 3] / size] * 1e6).astype(np.int64)
+    _, group = np.unique(key, axis=0, return_inverse=True)
+    group = group.ravel()
+    n_groups = int(group.max()) + 1
+    omega = np.bincount(group, weights=_solid_angles(pts, simp, com), minlength=n_groups) / (4 * np.pi)
+
+    normal = np.zeros((n_groups, 3))
+    height = np.zeros(n_groups)
+    edges: list[list[tuple[float, float, int]]] = [[] for _ in range(n_groups)]   # (signed dist, seg dist, nbr group)
+    for g in range(n_groups):
+        tris = np.flatnonzero(group == g)
+        n, off = eq[tris[0], :3], eq[tris[0], 3]
+        normal[g] = n
+        height[g] = -(n @ com + off)
+        q = com + height[g] * n                                  # com projected onto the face plane
+        inside = pts[np.unique(simp[tris])].mean(axis=0)
+        for t in tris:
+            for j in range(3):
+                other = nbr[t, j]
+                if group[other] == g:
+                    continue
+                a, b = pts[simp[t, (j + 1) % 3]], pts[simp[t, (j + 2) % 3]]
+                m = np.cross(n, b - a)
+                m /= np.linalg.norm(m)
+                if m @ (inside - a) < 0:
+                    m = -m
+                ab = b - a
+                u = np.clip((q - a) @ ab / (ab @ ab), 0.0, 1.0)
+                edges[g].append((float(m @ (q - a)), float(np.linalg.norm(q - (a + u * ab))), int(group[other])))
+    stable = np.array([bool(e) and min(s for s, _, _ in e) > 1e-3 * size for e in edges])
+    if not stable.any():
+        raise MeshError("no stable resting face found on the convex hull")
+
+    def roll_down(g: int) -> int | None:
+        seen = set()
+        while not stable[g]:
+            if g in seen:
+                return None                                      # a cycle: no quasi-static answer
+            seen.add(g)
+            g = min((e for e in edges[g] if e[0] < 0), key=lambda e: e[1])[2]
+        return g
+
+    ends = [roll_down(g) for g in range(n_groups)]
+    # group the stable faces into rests: congruent about z once each is turned face down
+    rests: list[list[int]] = []
+    frames: list[np.ndarray] = []
+    for g in sorted(np.flatnonzero(stable), key=lambda g: height[g]):
+        vg = (pts - com) @ rotation_between(normal[g], [0.0, 0.0, -1.0]).T
+        for r, rep in enumerate(rests):
+            if abs(height[rep[0]] - height[g]) < tol and _congruent_about_z(frames[r], vg, tol):
+                rep.append(int(g))
+                break
+        else:
+            rests.append([int(g)])
+            frames.append(vg)
+    rest_of = {g: r for r, members in enumerate(rests) for g in members}
+    mass = np.zeros(len(rests))
+    for g, end in enumerate(ends):
+        if end is not None:
+            mass[rest_of[end]] += omega[g]
+    # The margin of a rest is its energy barrier: the lowest saddle of the com height over the
+    # orientations between it and another rest. For a convex hull the saddles are balances on an
+    # edge (com straight above the edge, its foot inside the segment, the direction between the
+    # two faces' normals); from there the part rolls down to each side's rest.
+    lowest = np.full(len(rests), np.inf)
+    tips_to = np.full(len(rests), -1)
+    for t in range(len(simp)):
+        for j in range(3):
+            other = nbr[t, j]
+            g1, g2 = group[t], group[other]
+            if g1 >= g2 or ends[g1] is None or ends[g2] is None:
+                continue                                        # each edge once, between distinct faces
+            r1, r2 = rest_of[ends[g1]], rest_of[ends[g2]]
+            if r1 == r2:
+                continue
+            a, b = pts[simp[t, (j + 1) % 3]], pts[simp[t, (j + 2) % 3]]
+            ab = b - a
+            u = (com - a) @ ab / (ab @ ab)
+            if not -1e-9 <= u <= 1 + 1e-9:
+                continue
+            p0 = a + u * ab - com
+            coef = np.linalg.lstsq(np.column_stack([normal[g1], normal[g2]]), p0, rcond=None)[0]
+            if coef.min() < -1e-9 * np.linalg.norm(p0):
+                continue                                        # not a balance between these two faces
+            s = float(np.linalg.norm(p0))
+            for r, dest in ((r1, r2), (r2, r1)):
+                if s < lowest[r]:
+                    lowest[r], tips_to[r] = s, dest
+    rest_height = np.array([height[m[0]] for m in rests])
+    tip = np.where(np.isfinite(lowest), np.degrees(np.arccos(np.clip(rest_height / lowest, -1.0, 1.0))), 90.0)
+    keep = tip >= min_tip_deg
+    if not keep.any():
+        raise MeshError(f"no resting pose has a stability margin of {min_tip_deg} deg; the largest is "
+                        f"{tip.max():.1f} deg")
+    for r in np.argsort(tip):
+        if keep[r]:
+            continue
+        dest, hops = int(tips_to[r]), 0
+        while dest >= 0 and not keep[dest] and hops < len(rests):
+            dest, hops = int(tips_to[dest]), hops + 1
+        if dest >= 0 and keep[dest]:
+            mass[dest] += mass[r]
+        mass[r] = 0.0
+    prefer = np.asarray(prefer_normal, float) / np.linalg.norm(prefer_normal)
+    total = mass[keep].sum()
+    out = []
+    for r in np.flatnonzero(keep):
+        normals = normal[rests[r]]
+        rep = normals[int(np.argmax(normals @ prefer))]
+        out.append(StableRest(rotation_between(rep, [0.0, 0.0, -1.0]), float(height[rests[r][0]]), normals.copy(),
+                              float(tip[r]), float(mass[r] / total) if total > 0 else 0.0))
+    out.sort(key=lambda p: (round(p.height / tol), -p.probability))
+    return tuple(out)

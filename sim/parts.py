@@ -28,13 +28,14 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from perception.frames import COARSE_LABELS
-from sim.meshes import Mesh, MeshError, loft_rings, mass_properties, mesh_volume, most_stable_rest
+from sim.meshes import Mesh, MeshError, loft_rings, mass_properties, mesh_volume, most_stable_rest, stable_rests
 
 __all__ = [
     "FORMAT_VERSION", "Material", "Mesh", "PROBE_CLASSES", "PartDataError", "PartMJCF", "PartSpec",
-    "TRAINING_CLASSES", "UnknownPart", "footprint_extents", "get_part", "load_material", "load_parts",
-    "mesh_volume", "part_inertia", "part_mass", "part_material_xml", "part_mesh", "part_mesh_xml", "part_mjcf",
-    "part_names", "rest_height", "screw_tilt", "T_part_canon",
+    "STABLE_MIN_TIP_DEG", "StablePose", "TRAINING_CLASSES", "UnknownPart", "footprint_extents", "get_part",
+    "load_material", "load_parts", "match_stable_pose", "mesh_volume", "part_inertia", "part_mass",
+    "part_material_xml", "part_mesh", "part_mesh_xml", "part_mjcf", "part_names", "rest_height", "screw_tilt",
+    "stable_poses", "T_part_canon",
 ]
 
 FORMAT_VERSION = 1
@@ -479,6 +480,98 @@ def screw_tilt(spec: PartSpec) -> float:
     if x_com <= k:
         return 0.0
     return math.atan2(af - dia, 2 * (length - c))
+
+
+# A resting pose counts as stable when the part must be tipped by at least this much to leave it
+# for another rest (StableRest.tip_deg: the energy barrier as an equivalent tipping angle). This
+# inventory's lying rests (gear hub up / hub down, nut faces, screw on its side) need 55-84 deg;
+# its standing ones need 39 deg or less: a screw on its head 21-39, a nut on a hex flat 15-25, a
+# screw on its tip 8-14, a gear on its teeth 1-7. Parts poured on a table are knocked out of
+# those by the rest of the pour; MuJoCo keeps them when dropped gently, so random drops re-drop
+# a part that ends standing (sim/scenes.py).
+STABLE_MIN_TIP_DEG = 45.0
+
+
+@dataclass(frozen=True)
+class StablePose:
+    """One distinct stable way a part lies on a horizontal table (up to yaw and its symmetries).
+
+    `index` is its place in `stable_poses(spec)` (0 = lowest centre of mass = the `part` frame's
+    identity pose). `label` names it: gears `hub_up` / `hub_down`, flange nuts `flange_down` /
+    `flange_up`, plain nuts `flat` (both faces are one pose by symmetry), screws `side` (any roll:
+    the hex flats are one pose); standing rests, when asked for, are `on_edge`, `head_down`,
+    `tip_down`. `R_world_part` (3,3) turns the part frame into a world frame with +z up (yaw 0);
+    `height` (m) is the centre of mass above the table top. `normals_part` (k, 3) are the outward
+    normals (part frame) of every hull face the part can rest on in this pose, the support face
+    being the one pointing straight down. `tip_deg` and `probability`: see sim.meshes.StableRest.
+    """
+
+    index: int
+    label: str
+    R_world_part: np.ndarray
+    height: float
+    tip_deg: float
+    probability: float
+    normals_part: np.ndarray
+
+    def T_table_part(self, yaw_rad: float = 0.0) -> np.ndarray:
+        """4x4 pose of the resting part in a table frame (origin on the table top under the centre
+        of mass, +z up), turned by `yaw_rad` about the vertical."""
+        c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+        T = np.eye(4)
+        T[:3, :3] = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ self.R_world_part
+        T[2, 3] = self.height
+        return T
+
+
+def _rest_label(spec: PartSpec, normals_part: np.ndarray) -> str:
+    """Name of a rest from its support normals, read in the drawing frame `canon`."""
+    n_canon = normals_part @ T_part_canon(spec)[:3, :3]      # rows: R_canon_part @ n
+    if spec.coarse == "screw":
+        axial = float(n_canon[0, 0])
+        return "head_down" if axial < -0.9 else "tip_down" if axial > 0.9 else "side"
+    z = n_canon[:, 2]
+    if np.all(np.abs(z) < 0.5):
+        return "on_edge"
+    if spec.coarse == "gear":   # canon: hub on top, so the bottom face down is hub up
+        return "hub_up" if z[0] < 0 else "hub_down"
+    if spec.dims["flange_diameter"] > 0:
+        return "flange_down" if z[0] < 0 else "flange_up"
+    return "flat" if (z > 0.9).any() and (z < -0.9).any() else ("face_down" if z[0] < 0 else "face_up")
+
+
+@lru_cache(maxsize=128)
+def stable_poses(spec: PartSpec, min_tip_deg: float = STABLE_MIN_TIP_DEG) -> tuple[StablePose, ...]:
+    """The distinct stable resting poses of `spec` on a horizontal table, lowest centre of mass
+    first (pose 0 is the `part` frame's identity), keeping those whose margin is at least
+    `min_tip_deg` (see STABLE_MIN_TIP_DEG; pass 0 for every geometric rest). This inventory: a
+    gear 2 (hub_up, hub_down), a flange nut 2 (flange_down, flange_up), a plain nut 1 (flat), a
+    screw 1 (side). Cached; the arrays are read-only.
+    """
+    rests = stable_rests(part_mesh(spec), np.zeros(3), min_tip_deg=min_tip_deg)
+    out = []
+    for k, r in enumerate(rests):
+        R = np.array(r.R_rest_mesh)
+        normals = np.array(r.normals_mesh)
+        R.flags.writeable = False
+        normals.flags.writeable = False
+        out.append(StablePose(k, _rest_label(spec, normals), R, r.height, r.tip_deg, r.probability, normals))
+    return tuple(out)
+
+
+def match_stable_pose(spec: PartSpec, R_world_part: np.ndarray, tol_deg: float = 5.0,
+                      poses: Sequence[StablePose] | None = None) -> int | None:
+    """Index of the pose in `poses` (default stable_poses(spec)) whose support face points straight
+    down in the part orientation `R_world_part` (3,3 or 4,4), within `tol_deg`; None if none does
+    (the part stands on an edge, its head, ... or is not at rest on a level table)."""
+    R = np.asarray(R_world_part, dtype=np.float64)[:3, :3]
+    down_part = R.T @ np.array([0.0, 0.0, -1.0])
+    best, best_cos = None, math.cos(math.radians(tol_deg))
+    for p in (stable_poses(spec) if poses is None else poses):
+        c = float(np.max(p.normals_part @ down_part))
+        if c >= best_cos:
+            best, best_cos = p.index, c
+    return best
 
 
 def footprint_extents(spec: PartSpec) -> tuple[tuple[float, float], tuple[float, float]]:
