@@ -13,45 +13,43 @@ from perception.benchmark.dataset import BenchmarkDataset
 from perception.benchmark.evaluate import EvalConfig, Evaluation
 from perception.benchmark.pipeline import Pipeline, PipelineConfig
 from perception.benchmark.report import Tables, build_report
-from sim.tiers.config import TierConfig
 from sim.tiers.generate import generate_tiers
 
-TINY = TierConfig.quick_config(seed=3).with_(
-    training=("gear_a", "screw_a", "screw_c"), tv1_frames=8, render_elevations_deg=(40.0,), render_azimuths=6,
-    render_size_px=64, rli_images=3, bv_videos=1, bv_frames_per_video=1, si_per_probe=3,
-    test_composition=((1, 2), (3, 2)), test_per_probe=2)
 SUMMARY_KEYS = ("loc_recall", "overall_k10", "training16_k10", "unseen2_k10", "unseen2_nofusion_k10",
                 "unseen2_fusion_gain_k10_pp", "training16_fusion_mcnemar_p_k10", "vs_protonet_overall_p_k10",
                 "vs_linear_overall_p_k10", "closed16_k10", "command", "seed", "quick")
 
 
+ENDTOEND_KEYS = ("endtoend_overall_k10", "endtoend_min_class_k10", "endtoend_min_class_name_k10",
+                 "endtoend_unseen2_k10", "endtoend_localisation_recall")
+
+
 @pytest.fixture(scope="module")
-def tiers(tmp_path_factory):
-    root = tmp_path_factory.mktemp("bench") / "tiers"
-    manifest = generate_tiers(root, TINY, progress=False)
-    return root, manifest
+def tiers(tiny_tiers):
+    return tiny_tiers
 
 
-def test_tiers_follow_the_layout_and_resume(tiers):
+def test_tiers_follow_the_layout_and_resume(tiers, tiny_tier_config):
     root, manifest = tiers
+    cfg = tiny_tier_config
     ds = BenchmarkDataset(root, verify=True)
-    assert ds.training == list(TINY.training) and ds.probes == ["screw_h", "screw_i"]
+    assert ds.training == list(cfg.training) and ds.probes == ["screw_h", "screw_i"]
     test = ds.tier("Test")
-    assert len(test) == TINY.n_test_images
+    assert len(test) == cfg.n_test_images
     labels = [i.cls for rec in test.records for i in test.instances(rec)]
-    assert len(labels) == TINY.n_test_instances and labels.count("screw_h") == TINY.test_per_probe
-    assert len(ds.video("gear_a")) == TINY.tv1_frames
+    assert len(labels) == cfg.n_test_instances and labels.count("screw_h") == cfg.test_per_probe
+    assert len(ds.video("gear_a")) == cfg.tv1_frames
     assert L.read_depth(root / "Test" / "depth" / "000000.png").dtype == np.float32
     # a second run regenerates nothing and gives the same checksums; a damaged file is redone
-    again = generate_tiers(root, TINY, tiers=("RLI12",), progress=False)
+    again = generate_tiers(root, cfg, tiers=("RLI12",), progress=False)
     assert again["files"] == manifest["files"]
     victim = root / "RLI12" / "rgb" / "000000.png"
     victim.write_bytes(b"broken")
-    fixed = generate_tiers(root, TINY, tiers=("RLI12",), progress=False)
+    fixed = generate_tiers(root, cfg, tiers=("RLI12",), progress=False)
     assert fixed["files"]["RLI12/rgb/000000.png"] == manifest["files"]["RLI12/rgb/000000.png"]
 
 
-def test_eval_report_is_computed_from_the_data(tiers, tmp_path):
+def test_eval_report_is_computed_from_the_data(tiers, tiny_tier_config, tmp_path):
     root, _ = tiers
     ds = BenchmarkDataset(root)
     pipe = Pipeline(ds, tmp_path / "work", PipelineConfig(episodes=30, seed=0), progress=False)
@@ -67,6 +65,16 @@ def test_eval_report_is_computed_from_the_data(tiers, tmp_path):
     for key in SUMMARY_KEYS[:10]:
         assert np.isfinite(s[key]) and (key.endswith("_pp") or 0.0 <= s[key] <= 1.0), key
     assert "Table 5" in md and "Proposition 1" in md
+    # end to end: the K=3 inventory of this evaluation on every Test instance, worst class first
+    e2e = js["tables"]["endtoend"]
+    assert set(ENDTOEND_KEYS) <= set(s) and e2e["support_k"] == 3
+    records = json.loads((tmp_path / "work" / "endtoend" / "records_k3.json").read_text())["records"]
+    assert e2e["n_instances"] == tiny_tier_config.n_test_instances == len(records)
+    accs = [row["accuracy"] for row in e2e["per_class"]]
+    assert accs == sorted(accs) and s["endtoend_min_class_k10"] == accs[0]
+    assert s["endtoend_min_class_name_k10"] == e2e["per_class"][0]["class"]
+    assert s["endtoend_unseen2_k10"] == e2e["unseen2"]["accuracy"] and e2e["unseen2"]["classes"] == ["screw_h", "screw_i"]
+    assert "## End-to-end recognition (K=3)" in md and f"| {e2e['per_class'][0]['class']} |" in md
     assert all(v["violations"] == 0 for v in js["tables"]["interference"].values())
     json.dumps(js)  # plain JSON
     # the numbers come from the predictions: flipping one prediction moves the overall accuracy
@@ -78,14 +86,13 @@ def test_eval_report_is_computed_from_the_data(tiers, tmp_path):
     assert ev.L18.shape == (len(ev.y_test), 5)
 
 
-def test_onboard_builds_a_loadable_inventory(tiers, tmp_path):
-    from perception.benchmark.run import build_inventory
+def test_onboard_builds_a_loadable_inventory(tiers, tiny_inventory):
     from perception.recognizer import Recognizer
 
     root, _ = tiers
-    inv = build_inventory(root, tmp_path / "work", tmp_path / "inv", k=3, quick=True, progress=False)
+    inv = tiny_inventory
     assert inv.class_names == ["gear_a", "screw_a", "screw_c", "screw_h", "screw_i"]
-    rec = Recognizer.load(tmp_path / "inv")
+    rec = Recognizer.load(inv.root)
     ds = BenchmarkDataset(root)
     test = ds.tier("Test")
     r0 = test.records[0]

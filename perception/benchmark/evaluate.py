@@ -1,25 +1,35 @@
 """The paper's evaluation protocol (Sec. 5) on a benchmark folder: Tables 1-5, interference
-with the Proposition-1 bound, separability, localisation recall, the domain gap.
+with the Proposition-1 bound, separability, localisation recall, the domain gap, and the
+end-to-end accuracy of the K = max(ks) recognizer built from these stages (endtoend.py).
 
 Accuracy is over matched detections only. Support-dependent numbers are means over `n_draws`
 random support draws per K; McNemar uses the first draw. A pool of budget K holds min(K, n)
 views of a class whose bank has n views. Fusion (theta, lambda) is calibrated once on RLI12
-(CALIPER, largest K, first draw) and frozen; nothing is tuned on Test.
+(CALIPER, largest K, first draw) and frozen; nothing is tuned on Test. End to end, one
+inventory (its support drawn once, by the evaluation's seed) runs `Recognizer.recognize` on
+every Test image, missed instances counted wrong (`Evaluation.endtoend`).
 """
 from __future__ import annotations
 
+import shutil
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 from scipy.special import logsumexp
 from tqdm import tqdm
 
+from perception.bank import SupportBank
 from perception.benchmark.baselines import LinearClassifier, prototype_scores
+from perception.benchmark.endtoend import score_endtoend
+from perception.benchmark.layout import write_json
 from perception.benchmark.metrics import confusion, interference, mcnemar, separability_matrix
 from perception.benchmark.pipeline import Pipeline
 from perception.fusion import FusionParams, calibrate, fuse
-from perception.head import l2_normalise
+from perception.head import OnnxHead, l2_normalise
+from perception.inventory import Inventory
+from perception.recognizer import Recognizer
 from perception.size_profile import SizeProfile
 
 
@@ -30,6 +40,7 @@ class EvalConfig:
     seed: int = 0
     linear_draws: tuple[int, ...] = (5, 2, 1)   # Table 2: K=1 five draws, K=5 two partitions, K=10 all
     sep_max_views: int = 120
+    endtoend: bool = True                       # score the K = max(ks) recognizer end to end on Test
 
 
 def _pool_rows(rng: np.random.Generator, rows_per_class: list[np.ndarray], k: int) -> list[np.ndarray]:
@@ -214,10 +225,45 @@ class Evaluation:
             m.setdefault("raw_real", {})[k] = self._support_method("raw", None, k, self.rows_real, None)
         res["separability"] = self.separability(heads[kmax])
         res["timing_s"] = {"heads_and_calibration": t_eval - t0, "evaluation": time.perf_counter() - t_eval}
+        if cfg.endtoend:
+            t_e2e = time.perf_counter()
+            res["endtoend"] = self.endtoend(heads[kmax], kmax, fusion)
+            res["timing_s"]["endtoend"] = time.perf_counter() - t_e2e
         res["onboarding"] = {c: {"mask_iou": ob.mask_iou, "profile": ob.profile.to_dict()}
                              for c, ob in self.onboarding.items()}
         res["probe_profiles"] = {p: prof.to_dict() for p, prof in zip(self.probes, self.profiles18[len(self.training):])}
         return res
+
+    def inventory(self, head: OnnxHead, k: int, fusion: FusionParams, root: Path) -> Inventory:
+        """The inventory of this evaluation at budget k, written to `root` (replaced): the head
+        trained at k, the fusion calibrated on RLI12, every training class's rendered+real bank
+        (the rows the K draws come from) with its TV1 size profile, every probe's SI10 bank with
+        its SI10 profile; support drawn once (k per class) with the evaluation's seed."""
+        root = Path(root)
+        if root.exists():
+            shutil.rmtree(root)
+        bank, _, _ = self._embed(head)
+        sources = np.array(["rendered"] * len(self.fr) + ["real"] * len(self.ft) + ["enroll"] * len(self.fs))
+        inv = Inventory.create(root, self.pipe.backbone().identity, head_file=head.path, fusion=fusion,
+                               segmenter={"name": self.pipe.cfg.segmenter, "kwargs": {}}, support_k=k,
+                               support_seed=self.cfg.seed,
+                               provenance={"built_by": "caliper-cell eval (end-to-end scoring)",
+                                           "tiers_fingerprint": self.pipe.ds.fingerprint})
+        for cls, rows, prof in zip(self.classes18, self.rows_mixed + self.rows_probe, self.profiles18):
+            inv.add_class(cls, self.pipe.ds.coarse(cls), SupportBank(bank[rows], sources[rows]), prof)
+        return inv
+
+    def endtoend(self, head: OnnxHead, k: int, fusion: FusionParams) -> dict:
+        """End-to-end scores (endtoend.EndToEndResult.summary) of the budget-k inventory on the
+        Test tier, through `Recognizer.load` as the cell loads it; the per-instance records go to
+        `<work>/endtoend/records_k<k>.json`."""
+        out = self.pipe.work / "endtoend"
+        inv = self.inventory(head, k, fusion, out / f"inventory_k{k}")
+        rec = Recognizer.load(inv.root, backbone=self.pipe.backbone())
+        result = score_endtoend(rec, self.pipe.ds.tier("Test"), self.pipe.cfg.iou_thr, progress=self.pipe.progress,
+                                desc=f"end-to-end Test (K={k})")
+        write_json(out / f"records_k{k}.json", result.to_dict())
+        return result.summary()
 
     def separability(self, head) -> dict:
         """S(A->B) per coarse category on support data only (rendered+real banks, SI10 banks)."""
