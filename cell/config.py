@@ -21,6 +21,10 @@ CONTROL_FREQUENCIES_HZ = (125.0, 500.0)   # CB3 and e-Series
 # The D455 wrist bracket's CAD values (sim.d455.DESIGN_T_FLANGE_CAM is the same mount)
 DEFAULT_MOUNT_XYZ_MM = (12.0, -80.0, 35.0)
 DEFAULT_MOUNT_RPY_DEG = (12.0, 0.0, 90.0)
+# The second look's camera distance above the part (m): inside the D455's depth range (Min-Z
+# 0.52 m at 1280 x 720, sim/d455.py) with the part's height and the depth noise to spare.
+SECOND_LOOK_DISTANCE_M = 0.58
+SECOND_LOOK_DISTANCE_MM_RANGE = _LOOK_MM = (540.0, 1500.0)
 
 
 def mount_from_cad(xyz_mm, rpy_deg) -> np.ndarray:
@@ -77,6 +81,9 @@ class CellConfig:
                                                  "marker_mm": 22.0, "dictionary": "DICT_5X5_100", "legacy": False})
     capture_retries: int = 3
     state_timeout_s: float = 30.0
+    second_look: bool = True            # look again from above a part before reporting it not sure
+    second_look_distance_m: float = SECOND_LOOK_DISTANCE_M
+    second_look_match_m: float = 0.025  # the part in the second view: within this of the home point (m)
     source: str = "<defaults>"
 
 
@@ -137,6 +144,9 @@ legacy = false                 # true for boards printed by OpenCV < 4.6 tools
 [cycle]
 capture_retries = 3            # captures tried before a camera fault
 state_timeout_s = 30.0         # any state running longer than this faults the cycle
+second_look = true             # a part the cell is not sure of gets a view centred over it first
+second_look_distance_mm = {SECOND_LOOK_DISTANCE_M * 1000:.1f}   # camera above the part, {_LOOK_MM[0]:.0f}-{_LOOK_MM[1]:.0f} (D455 Min-Z 520)
+second_look_match_mm = 25.0    # the part in the second view lies within this of the home view's point
 """
 
 
@@ -258,6 +268,16 @@ def parse_config(text: str, path: str = "<string>") -> CellConfig:
     requested = r.string("recognition", "requested_class", d.requested_class)
     if policy == "requested_class" and not requested:
         raise r.fail("recognition", "requested_class", 'is required with selection_policy = "requested_class"')
+    second_look = r.get("cycle", "second_look", d.second_look)
+    if not isinstance(second_look, bool):
+        raise r.fail("cycle", "second_look", f"must be true or false, got {second_look!r}")
+    look_mm = r.number("cycle", "second_look_distance_mm", d.second_look_distance_m * 1000)
+    lo, hi = SECOND_LOOK_DISTANCE_MM_RANGE
+    if not lo <= look_mm <= hi:
+        raise r.fail("cycle", "second_look_distance_mm",
+                     f"must be {lo:.0f}-{hi:.0f} mm, got {look_mm:g}: the D455 gives no depth nearer than its "
+                     f"Min-Z (520 mm), and the part's top stands above the table; {SECOND_LOOK_DISTANCE_M * 1000:.0f} "
+                     "is the default")
     return CellConfig(
         robot_host=r.string("robot", "host", d.robot_host),
         robot_model=model,
@@ -284,6 +304,9 @@ def parse_config(text: str, path: str = "<string>") -> CellConfig:
         board=board,
         capture_retries=int(r.number("cycle", "capture_retries", d.capture_retries, 1, 20)),
         state_timeout_s=r.number("cycle", "state_timeout_s", d.state_timeout_s, 1.0, 3600.0),
+        second_look=second_look,
+        second_look_distance_m=look_mm / 1000,
+        second_look_match_m=r.number("cycle", "second_look_match_mm", d.second_look_match_m * 1000, 2.0, 100.0) / 1000,
         source=path,
     )
 

@@ -8,12 +8,20 @@ simulation, after an operator's confirmation on hardware). Ctrl-C becomes "stop"
 decelerates, the driver's script stops, the camera closes and the records are flushed.
 
 Every motion is planned and checked before the first setpoint leaves (PLAN plans and checks
-the hover, drop and return moves together).
+the hover, drop and return moves together; LOOK_AGAIN the move to a second view and back).
+
+A part the cell is not sure of gets one second look per run (cell/second_look.py): a view
+centred over it, captured from above, and a decision over both views. The arm captures there
+and returns home at once (CAPTURE_AGAIN), so every plan starts from home as the hover's does;
+a part that is sure after its second look is pointed at from the second view's mask (whole
+and centred there). A part still not sure is remembered by its home-view point and never looked
+at again; the run goes on with the others and ends when every part left is not sure and has
+had its second look (or the table is clear).
 """
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable, Protocol
 
 import numpy as np
@@ -21,6 +29,7 @@ import numpy as np
 from cell.backproject import compensate_goal, hover_pose, major_axis_yaw_in_base, part_point_in_base
 from cell.config import CellConfig
 from cell.records import RunRecorder, summary_table
+from cell.second_look import SAME_PART_M, fuse_views, match_part, out_of_view, touches_border, view_pose, view_summary
 from cell.selection import Judgement, judge, select_target
 from cell.states import TERMINAL, State, next_state
 from motion.arm import Arm, ArmDisconnected, ArmError, ArmState, ExecutionReport
@@ -74,13 +83,52 @@ class CellDevices:
     simulated: bool = False
 
 
+@dataclass(eq=False)          # compared by identity: one object per look
+class _Look:
+    """One second look at a not-sure part (see cell/second_look.py). Base frame, m."""
+
+    cycle: int
+    home: Judgement                      # the home view's (not sure) judgement of the part
+    p_base: np.ndarray                   # the home view's point of the part: the view's centre
+    status: str = "planned"              # -> "skipped" | "resolved" | "not_sure" | "interrupted"
+    reason: str = ""
+    T_base_cam: np.ndarray | None = None  # the planned view's camera pose
+    plans: dict = field(default_factory=dict)
+    executions: dict = field(default_factory=dict)
+    frame: RGBDFrame | None = None
+    T_base_flange: np.ndarray | None = None   # the flange pose the robot reported at that capture
+    judgements: list = field(default_factory=list)   # the second view's, every part in it
+    matched: int | None = None            # which of them is this part
+    match_distance_m: float | None = None
+    decision: Judgement | None = None     # over both views
+
+    def record(self) -> dict:
+        second = self.judgements[self.matched] if self.matched is not None else None
+        return {
+            "part": self.home.index, "home_class": self.home.recognition.fine_class,
+            "point_base_m": self.p_base.tolist(), "status": self.status, "reason": self.reason,
+            "view_camera_base_m": None if self.T_base_cam is None else self.T_base_cam[:3, 3].tolist(),
+            "plan_checked": bool(self.plans),
+            "plan_duration_s": {k: p.duration for k, p in self.plans.items()},
+            "match_distance_m": self.match_distance_m,
+            "views": {"home": view_summary(self.home), "second": view_summary(second),
+                      "both": view_summary(self.decision)},
+        }
+
+
 @dataclass
 class _Cycle:
     index: int
     states: list = field(default_factory=list)
     frame: RGBDFrame | None = None
+    T_base_flange: np.ndarray | None = None   # at the capture of `frame`
     judgements: list = field(default_factory=list)
+    points: dict = field(default_factory=dict)   # judgement index -> its point in base (m) or None
     target: Judgement | None = None
+    target_frame: RGBDFrame | None = None        # the frame the target's mask is in (home or second view)
+    target_T_base_flange: np.ndarray | None = None
+    look: _Look | None = None                    # the second look in progress
+    looks: list = field(default_factory=list)    # every second look of this cycle
     tried: list = field(default_factory=list)
     skipped: list = field(default_factory=list)
     p_base: np.ndarray | None = None
@@ -112,12 +160,15 @@ class CellRunner:
         self.not_sure_final: list[dict] = []
         self._cycle = _Cycle(0)
         self._pointed: set[int] = set()
+        self._looked: list[_Look] = []          # second looks of this run (one per part at most)
         self._last_fault = ""
         self._handlers = {
             State.INIT: self._init, State.HOME: self._home, State.CAPTURE: self._capture,
             State.CLASSIFY: self._classify, State.SELECT: self._select, State.BACKPROJECT: self._backproject,
             State.PLAN: self._plan, State.HOVER: self._hover, State.DROP: self._drop,
             State.RETURN_HOME: self._return_home, State.FAULT: self._fault,
+            State.LOOK_AGAIN: self._look_again, State.CAPTURE_AGAIN: self._capture_again,
+            State.CLASSIFY_AGAIN: self._classify_again,
         }
 
     # ------------------------------------------------------------------ the loop
@@ -170,13 +221,19 @@ class CellRunner:
         return "ok"
 
     def _capture(self) -> str:
+        self._cycle.frame = self._grab()
+        self._cycle.T_base_flange = self.dev.arm.flange_pose()
+        return "ok"
+
+    def _grab(self) -> RGBDFrame:
+        """A frame with valid depth, after up to capture_retries tries (CellFault otherwise)."""
         last = None
         for attempt in range(1, self.cfg.capture_retries + 1):
             try:
-                self._cycle.frame = self.dev.camera.capture(timeout_s=2.0)
-                if not np.any(self._cycle.frame.depth > 0):
+                frame = self.dev.camera.capture(timeout_s=2.0)
+                if not np.any(frame.depth > 0):
                     raise CameraTimeout("frame has no valid depth at all (lens covered? emitter off?)")
-                return "ok"
+                return frame
             except CameraTimeout as err:
                 last = err
                 self.log(f"capture attempt {attempt}/{self.cfg.capture_retries} failed: {err}")
@@ -186,10 +243,7 @@ class CellRunner:
     def _classify(self) -> str:
         c = self._cycle
         recognitions = self.dev.recognizer.recognize(c.frame)
-        r = self.dev.recognizer
-        profiles = dict(zip(r.class_names, r.profiles))
-        c.judgements = judge(recognitions, self.cfg.min_margin, self.cfg.min_posterior, profiles,
-                             self.cfg.max_size_z)
+        c.judgements = self._judge(recognitions)
         c.timing = dict(self.dev.recognizer.last_timing)
         if not recognitions:
             c.outcome = "empty"
@@ -199,21 +253,81 @@ class CellRunner:
     def _select(self) -> str:
         c = self._cycle
         c.target = select_target(c.judgements, self.cfg.selection_policy, self.cfg.requested_class, skip=c.tried)
-        if c.target is None:
-            self.not_sure_final = [self._describe(j) for j in c.judgements if not j.sure]
-            c.outcome = "not_sure" if any(not j.sure for j in c.judgements) else "nothing_to_do"
-            if c.skipped and not any(not j.sure for j in c.judgements):
-                c.outcome = "unreachable"
-            return "none_sure"
-        c.tried.append(c.target.index)
+        if c.target is not None:
+            c.tried.append(c.target.index)
+            c.target_frame, c.target_T_base_flange = c.frame, c.T_base_flange
+            return "ok"
+        look = self._next_look()
+        if look is not None:
+            c.look = look
+            c.looks.append(look)
+            self._looked.append(look)
+            return "look_again"
+        self.not_sure_final = [d for d in (self._describe(j) for j in c.judgements if not j.sure) if d is not None]
+        c.outcome = "not_sure" if self.not_sure_final else ("unreachable" if c.skipped else "nothing_to_do")
+        return "none_sure"
+
+    def _look_again(self) -> str:
+        """Plan and check the move to a view centred over the part and back home."""
+        c = self._cycle
+        look, model, f = c.look, self.dev.model, self.cfg.speed_fraction
+        try:
+            T_view, look.T_base_cam = view_pose(look.p_base, self.cfg.second_look_distance_m,
+                                                c.T_base_flange @ self.dev.T_flange_cam, self.dev.T_flange_cam,
+                                                model.tcp)
+            to_view = self.planner.plan(self.cfg.home_q, [PoseGoal(T_view, "second view")], f)
+            to_home = self.planner.plan(to_view.q[-1], [JointGoal(self.cfg.home_q, "home")], f)
+            for plan in (to_view, to_home):
+                self.dev.checker.check(plan)
+        except (PlanRejected, Unreachable, ValueError) as err:
+            look.status, look.reason = "skipped", f"second view unreachable or unsafe: {err}"
+            self.log(f"cycle {c.index}: second look at {look.home.recognition.fine_class} skipped: {err}")
+            return "skip"
+        look.plans = {"view": to_view, "home": to_home}
         return "ok"
+
+    def _capture_again(self) -> str:
+        """Move to the second view, capture, return home."""
+        look = self._cycle.look
+        look.executions["view"] = self._execute(look.plans["view"])
+        look.frame = self._grab()
+        look.T_base_flange = self.dev.arm.flange_pose()
+        look.executions["home"] = self._execute(look.plans["home"])
+        return "ok"
+
+    def _classify_again(self) -> str:
+        """Recognise the second frame, find the part in it and decide over both views."""
+        c = self._cycle
+        look = c.look
+        recognitions = self.dev.recognizer.recognize(look.frame)
+        look.judgements = self._judge(recognitions)
+        tol = self.cfg.second_look_match_m
+        k, dist = match_part(look.p_base, look.frame, recognitions, look.T_base_flange @ self.dev.T_flange_cam, tol)
+        look.matched, look.match_distance_m = k, dist
+        home = look.home.recognition
+        if k is None:
+            nearest = "" if dist is None else f" (nearest {dist * 1000:.0f} mm)"
+            look.status = "not_sure"
+            look.reason = f"the second view shows no part within {tol * 1000:.0f} mm of the home view's point{nearest}"
+        else:
+            fused = fuse_views(home, recognitions[k], self.dev.recognizer, home_whole=not touches_border(home.mask))
+            look.decision = replace(self._judge([fused])[0], index=look.home.index)
+            if look.decision.sure:
+                look.status = "resolved"
+                c.target, c.target_frame, c.target_T_base_flange = look.decision, look.frame, look.T_base_flange
+                self.log(f"cycle {c.index}: second look: {home.fine_class} (not sure) -> "
+                         f"{fused.fine_class}, sure (posterior {look.decision.posterior:.2f})")
+                return "ok"
+            look.status, look.reason = "not_sure", look.decision.why_not
+        self.log(f"cycle {c.index}: {home.fine_class} still not sure after a second look: {look.reason}")
+        return "still_not_sure"
 
     def _backproject(self) -> str:
         c = self._cycle
         rec = c.target.recognition
-        T_base_flange = self.dev.arm.flange_pose()
+        T_base_flange = c.target_T_base_flange
         try:
-            c.p_base = part_point_in_base(c.frame, rec.mask, T_base_flange, self.dev.T_flange_cam)
+            c.p_base = part_point_in_base(c.target_frame, rec.mask, T_base_flange, self.dev.T_flange_cam)
         except PerceptionError as err:
             c.skipped.append({"index": c.target.index, "reason": f"no 3-D point: {err}"})
             return "skip"
@@ -248,7 +362,7 @@ class CellRunner:
         c = self._cycle
         c.executions["hover"] = self._execute(c.plans["hover"])
         if self.dev.truth is not None:
-            c.truth = self.dev.truth.identify(c.frame, c.target.recognition.mask)
+            c.truth = self.dev.truth.identify(c.target_frame, c.target.recognition.mask)
             if c.truth is not None:
                 tcp = self.dev.truth.true_tcp()[:3, 3]
                 c.pointing_error_mm = float(1000 * np.linalg.norm(tcp[:2] - c.truth[2][:2]))
@@ -329,17 +443,81 @@ class CellRunner:
                 self.log(f"shutdown: {close.__qualname__} failed: {err}")
         self.rec.close()
 
-    def _describe(self, j: Judgement) -> dict:
-        return {"index": j.index, "class": j.recognition.fine_class, "why": j.why_not,
-                "posterior": j.posterior, "margin": j.fused_margin}
+    def _judge(self, recognitions) -> list[Judgement]:
+        """The cell's floors (cell.selection.judge), and not sure for a part cut by the image border."""
+        r = self.dev.recognizer
+        profiles = dict(zip(r.class_names, r.profiles))
+        return out_of_view(judge(recognitions, self.cfg.min_margin, self.cfg.min_posterior, profiles,
+                                 self.cfg.max_size_z))
+
+    def _point(self, j: Judgement) -> np.ndarray | None:
+        """The home-view point (base, m) of judgement j of this cycle's capture, None without depth."""
+        c = self._cycle
+        if j.index not in c.points:
+            try:
+                c.points[j.index] = part_point_in_base(c.frame, j.recognition.mask, c.T_base_flange,
+                                                       self.dev.T_flange_cam)
+            except PerceptionError:
+                c.points[j.index] = None
+        return c.points[j.index]
+
+    def _looked_at(self, p_base: np.ndarray | None) -> _Look | None:
+        """The second look this run already gave the part at p_base (home-view point), if any."""
+        if p_base is None:
+            return None
+        near = [(float(np.linalg.norm(k.p_base[:2] - p_base[:2])), i) for i, k in enumerate(self._looked)]
+        near = [(d, i) for d, i in near if d <= SAME_PART_M]
+        return self._looked[min(near)[1]] if near else None
+
+    def _next_look(self) -> _Look | None:
+        """A second look for the most confident not-sure part of this capture that has not had
+        one this run (under requested_class: one that may be the requested class), or None."""
+        c = self._cycle
+        if not self.cfg.second_look:
+            return None
+        for j in sorted((j for j in c.judgements if not j.sure and j.index not in c.tried),
+                        key=lambda j: -j.posterior):
+            if self.cfg.selection_policy == "requested_class":
+                top2 = sorted(j.recognition.scores, key=j.recognition.scores.get, reverse=True)[:2]
+                if self.cfg.requested_class not in top2:
+                    continue
+            p = self._point(j)
+            if p is None or self._looked_at(p) is not None:
+                continue
+            c.tried.append(j.index)
+            return _Look(c.index, j, p)
+        return None
+
+    def _describe(self, j: Judgement) -> dict | None:
+        """A not-sure part of the last capture as the summary reports it; None for a part that
+        its second look made sure (it was then unreachable: the cycle's `skipped` says why)."""
+        look = self._looked_at(self._point(j))
+        if look is not None and look.status == "resolved":
+            return None
+        out = {"index": j.index, "class": j.recognition.fine_class, "why": j.why_not,
+               "posterior": j.posterior, "margin": j.fused_margin, "second_look": None}
+        if look is not None:
+            out["why"] = (f"after a second look: {look.reason}" if look.status == "not_sure"
+                          else f"{j.why_not}; no second look: {look.reason}")
+            out["second_look"] = {"cycle": look.cycle, "status": look.status,
+                                  "class": look.decision.recognition.fine_class if look.decision else None}
+        return out
 
     def _finish_cycle(self) -> None:
         c = self._cycle
         if c.frame is not None and c.judgements:
             self.rec.capture_image(c.index, c.frame.rgb, c.judgements, c.target.index if c.target else None)
-        motion_s = sum(e.duration_s for e in c.executions.values())
+        for n, look in enumerate(c.looks):
+            if look.status == "planned":         # a fault or stop cut it short: it may be tried again
+                look.status = "interrupted"
+                self._looked = [k for k in self._looked if k is not look]
+            if look.frame is not None and look.judgements:
+                self.rec.capture_image(c.index, look.frame.rgb, look.judgements, look.matched, suffix=f"_look{n}")
+        executions = list(c.executions.values()) + [e for k in c.looks for e in k.executions.values()]
+        motion_s = sum(e.duration_s for e in executions)
         compute_s = sum(s["t_wall_s"] for s in c.states if s["state"] in ("CAPTURE", "CLASSIFY", "SELECT",
-                                                                             "BACKPROJECT", "PLAN"))
+                                                                             "BACKPROJECT", "PLAN", "LOOK_AGAIN",
+                                                                             "CLASSIFY_AGAIN"))
         record = {
             "cycle": c.index, "outcome": c.outcome, "states": c.states,
             "recognitions": [dict(j.recognition.to_dict(), sure=j.sure, why_not=j.why_not, posterior=j.posterior)
@@ -347,8 +525,10 @@ class CellRunner:
             "target_class": c.target.recognition.fine_class if c.target else None,
             "target_point_base_m": None if c.p_base is None else c.p_base.tolist(),
             "skipped": c.skipped,
+            "second_look": any(k.status in ("resolved", "not_sure") for k in c.looks),
+            "second_looks": [k.record() for k in c.looks],
             "plan_duration_s": {k: p.duration for k, p in c.plans.items()},
-            "tracking_error_rad_max": max((e.max_tracking_error_rad for e in c.executions.values()), default=None),
+            "tracking_error_rad_max": max((e.max_tracking_error_rad for e in executions), default=None),
             "true_class": c.truth[1] if c.truth else None,
             "pointing_error_mm": c.pointing_error_mm,
             "perception_timing_s": c.timing,
@@ -357,7 +537,8 @@ class CellRunner:
         self.rec.write_cycle(record)
         if c.outcome in ("identified", "wrong", "pointed"):
             self.log(f"cycle {c.index}: {c.outcome} {record['target_class']}"
-                     + (f" (true {record['true_class']}, {c.pointing_error_mm:.2f} mm)" if c.truth else ""))
+                     + (f" (true {record['true_class']}, {c.pointing_error_mm:.2f} mm)" if c.truth else "")
+                     + (" after a second look" if any(k.status == "resolved" for k in c.looks) else ""))
         self._cycle = _Cycle(c.index + 1)
 
     def summary(self) -> dict:
@@ -366,6 +547,7 @@ class CellRunner:
         errors = [c["pointing_error_mm"] for c in pointed if c["pointing_error_mm"] is not None]
         times = [c["cycle_time_s"] for c in pointed]
         truth = self.dev.truth
+        looks = [k for c in cycles for k in c.get("second_looks", [])]
         return {
             "parts_total": truth.parts_total() if truth else None,
             "pointed": len(pointed),
@@ -373,6 +555,9 @@ class CellRunner:
             "wrong": sum(c["outcome"] == "wrong" for c in cycles),
             "not_sure": len(self.not_sure_final),
             "not_sure_parts": self.not_sure_final,
+            "second_looks": sum(k["status"] in ("resolved", "not_sure") for k in looks),
+            "second_look_resolved": sum(k["status"] == "resolved" for k in looks),
+            "second_looks_skipped": sum(k["status"] == "skipped" for k in looks),
             "pointing_error_mm_max": max(errors) if errors else None,
             "pointing_error_mm_median": float(np.median(errors)) if errors else None,
             "limit_violations": self.limit_violations,
@@ -395,7 +580,7 @@ def state_times(cycles: list[dict]) -> dict[str, list[float]]:
     out: dict[str, list[float]] = {}
     for c in cycles:
         for s in c["states"]:
-            moving = s["state"] in ("HOME", "HOVER", "DROP", "RETURN_HOME")
+            moving = s["state"] in ("HOME", "HOVER", "DROP", "RETURN_HOME", "CAPTURE_AGAIN")
             out.setdefault(s["state"], []).append(s["t_sim_s"] if moving else s["t_wall_s"])
     return out
 

@@ -1,8 +1,10 @@
 """Run records: a run directory with one JSONL line per cycle, annotated captures, a summary.
 
     <run_dir>/cycles.jsonl       one JSON object per cycle (states with timestamps, recognitions,
-                                 target, base-frame point, plan duration, tracking error, outcome)
+                                 target, base-frame point, plan duration, tracking error, outcome,
+                                 `second_looks`: where each second look went and what each view decided)
     <run_dir>/captures/sK_cNNN.png  capture of scene K, cycle NNN with boxes, labels (orange = not sure)
+    <run_dir>/captures/sK_cNNN_lookM.png  the cycle's M-th second look (the looked-at part highlighted)
     <run_dir>/summary.json       the run's summary (what `--report` also writes)
 """
 from __future__ import annotations
@@ -60,8 +62,8 @@ class RunRecorder:
         self.cycles: list[dict] = []
 
     def capture_image(self, cycle: int, rgb: np.ndarray, judgements: Sequence[Judgement],
-                      target_index: int | None) -> Path:
-        path = self.run_dir / "captures" / f"s{self.scene}_c{cycle:03d}.png"
+                      target_index: int | None, suffix: str = "") -> Path:
+        path = self.run_dir / "captures" / f"s{self.scene}_c{cycle:03d}{suffix}.png"
         cv2.imwrite(str(path), annotate(rgb, judgements, target_index))
         return path
 
@@ -82,11 +84,14 @@ class RunRecorder:
 
 
 def summary_table(cycles: Sequence[dict]) -> str:
-    """One screen: a line per cycle (target, outcome, error, time)."""
+    """One screen: a line per cycle (target, outcome, error, time); "+look" marks a cycle that
+    pointed after a second look, "looked N" one whose N second looks left the parts not sure."""
     lines = [f"{'scene':>5} {'cycle':>5}  {'target':<10} {'true':<10} {'outcome':<24} {'point err':>9}  {'cycle s':>7}"]
     for c in cycles:
         err = c.get("pointing_error_mm")
+        looks = [k["status"] for k in c.get("second_looks", []) if k["status"] in ("resolved", "not_sure")]
+        outcome = c["outcome"] + (" +look" if "resolved" in looks else f" looked {len(looks)}" if looks else "")
         lines.append(f"{c.get('scene', 0):>5} {c['cycle']:>5}  {str(c.get('target_class') or '-'):<10} {str(c.get('true_class') or '-'):<10} "
-                     f"{c['outcome']:<24} {'-' if err is None else f'{err:.2f} mm':>9}  "
+                     f"{outcome:<24} {'-' if err is None else f'{err:.2f} mm':>9}  "
                      f"{c.get('cycle_time_s', 0.0):>7.2f}")
     return "\n".join(lines)

@@ -16,16 +16,17 @@ from cell.config import CellConfig
 from cell.cycle import CellDevices
 from cell.safety import plan_checker, planning_model
 from motion.arm_spec import load_arm_spec
-from motion.transforms import inv_T, make_T, transform_points
+from motion.transforms import inv_T, make_T, rot_z, transform_points
 from perception.frames import RGBDFrame
 from perception.geometry import backproject_mask
 from perception.recognizer import Recognizer
 from sim.d455 import DepthNoiseModel
 from sim.factory_calibration import default_true_arm
-from sim.scenes import Scene, generate_scene
+from sim.parts import get_part, rest_height
+from sim.scenes import DROP_CLEARANCE_M, PartTruth, Scene, generate_scene, settle
 from sim.sim_arm import SimArm
 from sim.sim_camera import SimCamera
-from sim.world import WorldSpec, build_world
+from sim.world import PartPlacement, SceneError, WorldSpec, build_world
 
 
 @dataclass
@@ -62,19 +63,54 @@ class GroundTruth:
         self.scene.world.remove_part(instance)
 
 
+def _world_kwargs(config: CellConfig, resolution: tuple[int, int] | None) -> dict:
+    """WorldSpec fields of the cell: the configured arm with its factory calibration and TCP."""
+    nominal = load_arm_spec(config.robot_model)
+    return dict(resolution=resolution or config.camera_resolution, arm=config.robot_model,
+                true_arm=default_true_arm(nominal), T_flange_tcp=make_T(p=config.tcp_offset_m))
+
+
 def build_sim_scene(classes: Sequence[str], seed: int, config: CellConfig,
                     resolution: tuple[int, int] | None = None) -> Scene:
     """A settled scene for a dry run: the robot with its factory calibration, at home.
+
     No classes gives the empty table."""
-    nominal = load_arm_spec(config.robot_model)
-    world_kwargs = dict(resolution=resolution or config.camera_resolution, arm=config.robot_model,
-                        true_arm=default_true_arm(nominal), T_flange_tcp=make_T(p=config.tcp_offset_m))
+    world_kwargs = _world_kwargs(config, resolution)
     if not classes:
         world = build_world(WorldSpec(**world_kwargs))
         world.set_arm_q(config.home_q)
         return Scene(world=world, seed=seed)
     return generate_scene(classes, np.random.default_rng(seed), seed=seed, home_q=config.home_q,
                           with_visibility=False, **world_kwargs)
+
+
+def build_placed_scene(placements: Sequence[tuple[str, float, float, float]], config: CellConfig,
+                       resolution: tuple[int, int] | None = None) -> Scene:
+    """A settled scene with parts where a person puts them: (class, x, y, yaw) per part, the
+    world-frame table position (m) and the yaw about the table normal (rad), each part in its
+    resting pose; no overlap check (the caller places them apart). For tests and for
+    reproducing a layout seen on a real table (a part at the edge of the home view...)."""
+    if not placements:
+        raise SceneError("build_placed_scene needs at least one (class, x, y, yaw); use build_sim_scene([]) "
+                         "for the empty table")
+    parts = []
+    for cls, x, y, yaw in placements:
+        try:
+            spec = get_part(cls)
+        except KeyError as err:
+            raise SceneError(str(err)) from err
+        z = rest_height(spec) + DROP_CLEARANCE_M
+        parts.append(PartPlacement(cls, make_T(rot_z(yaw), (x, y, z))))
+    world = build_world(WorldSpec(parts=tuple(parts), **_world_kwargs(config, resolution)))
+    world.set_arm_q(config.home_q)
+    settle(world)
+    scene = Scene(world=world, seed=None)
+    for k, (cls, *_rest) in enumerate(placements):
+        T = world.part_pose(k)
+        if T[2, 3] < -0.01:
+            raise SceneError(f"part {k} ({cls}) at {placements[k][1:3]} fell off the table; place it on the table")
+        scene.truths.append(PartTruth(k, cls, get_part(cls).coarse, T))
+    return scene
 
 
 def sim_devices(scene: Scene, config: CellConfig, recognizer: Recognizer, T_flange_cam: np.ndarray,

@@ -2,13 +2,24 @@
 
     INIT -> HOME -> CAPTURE -> CLASSIFY -> SELECT -> BACKPROJECT -> PLAN -> HOVER -> DROP
          -> RETURN_HOME -> CAPTURE (next part) ... -> DONE
+    SELECT --look_again--> LOOK_AGAIN -> CAPTURE_AGAIN -> CLASSIFY_AGAIN --ok--> BACKPROJECT ...
+                           (skip: SELECT)                (still_not_sure: SELECT)
     any state --fault--> FAULT --recovered--> HOME      any state --stop--> STOPPED
 
+The second look (cell/second_look.py): when SELECT finds no sure part but a not-sure one that
+has not had its second look this run, LOOK_AGAIN plans and checks a view centred over it (an
+unreachable view is a skipped second look: back to SELECT), CAPTURE_AGAIN moves there,
+captures and returns home, CLASSIFY_AGAIN recognises the second frame and decides over both
+views: sure -> BACKPROJECT (point at it from the second view's mask), still not sure -> SELECT
+(the next part). SELECT ends the run (none_sure -> DONE) only when every part left is not sure
+and has had its second look.
+
 Events: "ok" (the state's work succeeded), "retry" (try the same state again), "empty" (no part
-on the table), "none_sure" (parts seen but none the cell is sure of / may point at), "skip"
-(this target cannot be reached: try the next one), "finished" (the selection policy is
-satisfied), "fault", "recovered", "stop" (operator / Ctrl-C), "give_up" (too many faults).
-A fault during FAULT's own recovery stops the cell.
+on the table), "none_sure" (parts seen but none the cell is sure of / may point at, and none
+left to look at again), "look_again" (a not-sure part gets its second look), "still_not_sure"
+(not sure after the second look either), "skip" (this target or view cannot be reached: try the
+next one), "finished" (the selection policy is satisfied), "fault", "recovered", "stop"
+(operator / Ctrl-C), "give_up" (too many faults). A fault during FAULT's own recovery stops the cell.
 """
 from __future__ import annotations
 
@@ -26,6 +37,9 @@ class State(enum.Enum):
     HOVER = "HOVER"
     DROP = "DROP"
     RETURN_HOME = "RETURN_HOME"
+    LOOK_AGAIN = "LOOK_AGAIN"
+    CAPTURE_AGAIN = "CAPTURE_AGAIN"
+    CLASSIFY_AGAIN = "CLASSIFY_AGAIN"
     DONE = "DONE"
     FAULT = "FAULT"
     STOPPED = "STOPPED"
@@ -39,7 +53,10 @@ TRANSITIONS: dict[State, dict[str, State]] = {
     S.HOME: {"ok": S.CAPTURE, **_ALWAYS},
     S.CAPTURE: {"ok": S.CLASSIFY, "retry": S.CAPTURE, **_ALWAYS},
     S.CLASSIFY: {"ok": S.SELECT, "empty": S.DONE, **_ALWAYS},
-    S.SELECT: {"ok": S.BACKPROJECT, "none_sure": S.DONE, **_ALWAYS},
+    S.SELECT: {"ok": S.BACKPROJECT, "look_again": S.LOOK_AGAIN, "none_sure": S.DONE, **_ALWAYS},
+    S.LOOK_AGAIN: {"ok": S.CAPTURE_AGAIN, "skip": S.SELECT, **_ALWAYS},
+    S.CAPTURE_AGAIN: {"ok": S.CLASSIFY_AGAIN, **_ALWAYS},
+    S.CLASSIFY_AGAIN: {"ok": S.BACKPROJECT, "still_not_sure": S.SELECT, **_ALWAYS},
     S.BACKPROJECT: {"ok": S.PLAN, "skip": S.SELECT, **_ALWAYS},
     S.PLAN: {"ok": S.HOVER, "skip": S.SELECT, **_ALWAYS},
     S.HOVER: {"ok": S.DROP, **_ALWAYS},

@@ -112,6 +112,8 @@ def test_unknown_part_is_not_sure_not_pointed(tmp_path, recognizer):
     summary = runner.run()
     assert summary["wrong"] == 0 and summary["identified"] == 1
     assert summary["not_sure"] == 1 and summary["not_sure_parts"][0]["why"]
+    assert summary["second_looks"] == 1 and summary["second_look_resolved"] == 0   # looked again, once
+    assert summary["not_sure_parts"][0]["why"].startswith("after a second look:")
     assert scene.world.part_present(0)                                    # screw_i still on the table
 
 
