@@ -7,6 +7,7 @@ scoring (identified / wrong, pointing error) and to take pointed parts away, nev
 """
 from __future__ import annotations
 
+import shlex
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
@@ -23,7 +24,7 @@ from perception.recognizer import Recognizer
 from sim.d455 import DepthNoiseModel
 from sim.factory_calibration import default_true_arm
 from sim.parts import get_part, rest_height
-from sim.scenes import DROP_CLEARANCE_M, PartTruth, Scene, generate_scene, settle
+from sim.scenes import DROP_CLEARANCE_M, PAPER_SCENE_SEEDS, PAPER_SCENES, PartTruth, Scene, generate_scene, settle
 from sim.sim_arm import SimArm
 from sim.sim_camera import SimCamera
 from sim.world import PartPlacement, SceneError, WorldSpec, build_world
@@ -74,7 +75,11 @@ def build_sim_scene(classes: Sequence[str], seed: int, config: CellConfig,
                     resolution: tuple[int, int] | None = None) -> Scene:
     """A settled scene for a dry run: the robot with its factory calibration, at home.
 
-    No classes gives the empty table."""
+    `caliper-cell sim` and `caliper-cell scene` both build their scenes here, so one
+    (classes, seed) gives the same settled parts through either command (the resolution does
+    not change the physics). No classes gives the empty table. The truths' visible fractions
+    are left None (sim.scenes.visible_fractions computes them, and stops the parts' last creep
+    while doing so: call it after reading the poses)."""
     world_kwargs = _world_kwargs(config, resolution)
     if not classes:
         world = build_world(WorldSpec(**world_kwargs))
@@ -82,6 +87,38 @@ def build_sim_scene(classes: Sequence[str], seed: int, config: CellConfig,
         return Scene(world=world, seed=seed)
     return generate_scene(classes, np.random.default_rng(seed), seed=seed, home_q=config.home_q,
                           with_visibility=False, **world_kwargs)
+
+
+def scene_plan(parts: str | None, seed: int | None, paper_scenes: bool = False) -> list[tuple[tuple[str, ...], int]]:
+    """(classes, seed) of every scene `caliper-cell sim` and `caliper-cell scene` build from
+    their --parts / --seed / --paper-scenes. The seed of each pair is that scene's own:
+    `--parts <classes> --seed <seed>` rebuilds it (build_sim_scene), through either command.
+
+    --paper-scenes: the paper's three part sets, settled with the paper's seeds (101, 202, 303),
+    or with S, S+1, S+2 given --seed S; --parts a,b,...: that set, settled with --seed (default
+    0); neither: the paper's part set (S mod 3) + 1 settled with seed S, and without --seed paper
+    scene 1 itself (its set, seed 101)."""
+    if seed is not None and seed < 0:
+        raise SceneError(f"--seed must be a whole number >= 0, got {seed}")
+    if paper_scenes:
+        seeds = PAPER_SCENE_SEEDS if seed is None else tuple(seed + k for k in range(len(PAPER_SCENES)))
+        return list(zip(PAPER_SCENES, seeds))
+    if parts is not None:
+        classes = tuple(c.strip() for c in parts.split(",") if c.strip())
+        if not classes:
+            raise SceneError(f"--parts {parts!r} names no class; give comma-separated class names, e.g. nut_a,screw_h")
+        return [(classes, 0 if seed is None else seed)]
+    if seed is None:
+        return [(PAPER_SCENES[0], PAPER_SCENE_SEEDS[0])]
+    return [(PAPER_SCENES[seed % len(PAPER_SCENES)], seed)]
+
+
+def reproduce_commands(classes: Sequence[str], seed: int, config_path: str | None = None) -> tuple[str, str]:
+    """The `caliper-cell sim` and `caliper-cell scene` command lines that rebuild this scene."""
+    tail = f" --parts {shlex.quote(','.join(classes))} --seed {seed}"
+    if config_path:
+        tail += f" --config {shlex.quote(str(config_path))}"
+    return f"caliper-cell sim{tail}", f"caliper-cell scene{tail}"
 
 
 def build_placed_scene(placements: Sequence[tuple[str, float, float, float]], config: CellConfig,

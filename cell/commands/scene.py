@@ -13,10 +13,16 @@ def register(sub: argparse._SubParsersAction) -> None:
         "scene", help="render a seeded simulated scene (RGB, depth, ground truth) to a folder",
         description="Drop parts on the simulated table by seed, settle them with physics, and save the wrist "
                     "camera's RGB (PNG), depth (16-bit PNG, millimetres), instance ids, an outside view and "
-                    "the ground truth (JSON), in the benchmark layout. No hardware needed.")
-    p.add_argument("--seed", type=int, default=0, help="scene seed (default 0)")
+                    "the ground truth (JSON), in the benchmark layout. No hardware needed. The scene is built "
+                    "as `caliper-cell sim` builds it (the same robot at the same home pose), so the same "
+                    "--parts, --seed and --config give the same settled parts through either command.")
+    p.add_argument("--seed", type=int, default=None,
+                   help="scene seed: with --parts the scene's seed (default 0); alone, the paper's part set "
+                        "(S mod 3) + 1 settled with seed S (default: paper scene 1, seed 101), as in `caliper-cell sim`")
     p.add_argument("--parts", default=None,
-                   help="comma-separated class names (default: one of the paper's deployment scenes, by seed)")
+                   help="comma-separated class names (default: one of the paper's part sets, by --seed)")
+    p.add_argument("--config", type=Path, default=None,
+                   help="cell TOML (robot, home pose, TCP; default: the built-in defaults), as for `caliper-cell sim`")
     p.add_argument("--resolution", default="1280x720", help="wrist camera WxH, 16:9 (default 1280x720)")
     p.add_argument("--no-noise", action="store_true", help="save clean renders (no depth-noise model)")
     p.add_argument("--out", type=Path, default=Path("runs/scene"),
@@ -37,26 +43,30 @@ def parse_resolution(text: str) -> tuple[int, int]:
 def run(args: argparse.Namespace) -> int:
     import cv2
 
+    from cell.config import CellConfig, load_config
     from cell.report import write_report
+    from cell.sim_cell import build_sim_scene, reproduce_commands, scene_plan
     from sim.d455 import DepthNoiseModel
-    from sim.scenes import PAPER_SCENES, generate_scene
+    from sim.scenes import visible_fractions
     from sim.sim_camera import SimCamera
-    from sim.world import SCENE_CAMERA, SceneError
+    from sim.world import SCENE_CAMERA
 
-    classes = args.parts.split(",") if args.parts else list(PAPER_SCENES[args.seed % len(PAPER_SCENES)])
     try:
-        scene = generate_scene(classes, np.random.default_rng(args.seed), seed=args.seed,
-                               resolution=parse_resolution(args.resolution))
-    except (SceneError, ValueError) as err:
+        config = load_config(args.config) if args.config else CellConfig()
+        [(classes, seed)] = scene_plan(args.parts, args.seed)
+        scene = build_sim_scene(classes, seed, config, resolution=parse_resolution(args.resolution))
+    except ValueError as err:              # ConfigError, SceneError
         raise SystemExit(f"caliper-cell scene: {err}") from err
-    cam = SimCamera(scene.world, np.random.default_rng(args.seed + 1),
+    poses = [t.T_world_part for t in scene.truths]      # as settled, before the visibility renders
+    fractions = visible_fractions(scene.world)
+    cam = SimCamera(scene.world, np.random.default_rng(seed + 1),
                     noise=None if args.no_noise else DepthNoiseModel())
     cam.start()
     frame = cam.capture()
     out = args.out
     from perception.benchmark.layout import write_depth, write_intrinsics, write_rgb
 
-    name = f"seed{args.seed:04d}.png"
+    name = f"seed{seed:04d}.png"
     for sub in ("rgb", "depth", "instance_ids"):
         (out / sub).mkdir(parents=True, exist_ok=True)
     write_rgb(out / "rgb" / name, frame.rgb)
@@ -66,14 +76,16 @@ def run(args: argparse.Namespace) -> int:
     outside, _, _ = scene.world.render(SCENE_CAMERA, depth=False, segmentation=False)
     cv2.imwrite(str(out / "outside_view.png"), cv2.cvtColor(outside, cv2.COLOR_RGB2BGR))
     truth = {
-        "seed": args.seed, "intrinsics": frame.intrinsics.to_dict(), "q_rad": frame.q.tolist(),
+        "seed": seed, "classes": list(classes), "intrinsics": frame.intrinsics.to_dict(), "q_rad": frame.q.tolist(),
         "T_world_cam": frame.meta["T_world_cam"].tolist(),
-        "parts": [{"index": t.index, "class": t.cls, "coarse": t.coarse, "T_world_part": t.T_world_part.tolist(),
-                   "visible_fraction": t.visible_fraction} for t in scene.truths],
+        "parts": [{"index": t.index, "class": t.cls, "coarse": t.coarse, "T_world_part": T.tolist(),
+                   "visible_fraction": f} for t, T, f in zip(scene.truths, poses, fractions)],
         "files": {"rgb": f"rgb/{name}", "depth": f"depth/{name} (uint16 millimetres, 0 = invalid)",
                   "instance_ids": f"instance_ids/{name} (uint16, 0 = no part, k + 1 = part k)"},
     }
     (out / "truth.json").write_text(json.dumps(truth, indent=2))
-    print(f"scene seed {args.seed}: {len(scene.truths)} parts ({', '.join(classes)}) -> {out}/")
-    write_report(args.report, {"seed": args.seed, "parts": classes, "out_dir": str(out)})
+    sim_cmd, scene_cmd = reproduce_commands(classes, seed, args.config)
+    print(f"scene seed {seed}: {len(scene.truths)} parts ({', '.join(classes)}) -> {out}/\n"
+          f"  rebuild it: {scene_cmd}\n  run the cell on it: {sim_cmd}")
+    write_report(args.report, {"seed": seed, "parts": list(classes), "out_dir": str(out), "reproduce": scene_cmd})
     return 0

@@ -11,17 +11,23 @@ import numpy as np
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "sim", help="dry-run the pick-and-point cycle in the MuJoCo cell (no hardware)",
-        description="Build a simulated scene (by seed, or the paper's three deployment scenes), then run the real "
+        description="Build a simulated scene (by seed, or the paper's three deployment part sets), then run the real "
                     "cell state machine on the simulated UR5e and D455: capture, CALIPER classification, hand-eye "
                     "back-projection with the calibration file, ruckig trajectories to the part and the drop pose, "
-                    "home. After each pointing the part is taken away, as an operator would. Writes a run "
-                    "directory with cycles.jsonl, annotated captures and summary.json.")
+                    "home. A part the cell is not sure of gets a second look from a view centred over it before "
+                    "it is reported. After each pointing the part is taken away, as an operator would. Writes a "
+                    "run directory with cycles.jsonl, annotated captures and summary.json. Each scene prints the "
+                    "`caliper-cell sim --parts ... --seed ...` and `caliper-cell scene ...` lines that rebuild it.")
     p.add_argument("--config", type=Path, default=None, help="cell TOML (default: the built-in defaults)")
     scene = p.add_mutually_exclusive_group()
     scene.add_argument("--paper-scenes", action="store_true",
-                       help="run the paper's three deployment scenes (7, 6, 5 parts: all 18 classes once)")
+                       help="run the paper's three part sets (7, 6, 5 parts: all 18 classes once), settled with "
+                            "the paper's seeds 101, 202, 303, or with S, S+1, S+2 given --seed S")
     scene.add_argument("--parts", default=None, help="comma-separated classes for one scene")
-    p.add_argument("--seed", type=int, default=0, help="scene seed (default 0: paper scene 1 unless --parts)")
+    p.add_argument("--seed", type=int, default=None,
+                   help="scene seed: with --parts the scene's seed (default 0); with --paper-scenes the first of "
+                        "three (see there); alone, the paper's part set (S mod 3) + 1 settled with seed S "
+                        "(default: paper scene 1, seed 101). Each scene prints the command that rebuilds it")
     p.add_argument("--inventory", default=None, help="inventory directory (default: config / shipped)")
     p.add_argument("--calibration", default=None, help="hand-eye calibration file (default: config / shipped)")
     p.add_argument("--speed", type=float, default=None, help="speed fraction 0 < f <= 1 (default: config)")
@@ -45,10 +51,9 @@ def run(args: argparse.Namespace) -> int:
     from cell.cycle import CellRunner
     from cell.records import RunRecorder, new_run_dir, summary_table
     from cell.report import write_report
-    from cell.sim_cell import build_sim_scene, sim_devices
+    from cell.sim_cell import build_sim_scene, reproduce_commands, scene_plan, sim_devices
     from cell.video import SceneRecorder
     from sim.d455 import d455_intrinsics
-    from sim.scenes import PAPER_SCENE_SEEDS, PAPER_SCENES
     from sim.world import SceneError
 
     try:
@@ -74,16 +79,11 @@ def run(args: argparse.Namespace) -> int:
         if args.through_rtde and args.record:
             raise ConfigError("--record follows the in-process simulated arm; it cannot be combined with "
                               "--through-rtde (the arm then moves in the controller process)")
-    except (ConfigError, ArtifactError, ValueError) as err:
+        scenes = scene_plan(args.parts, args.seed, args.paper_scenes)
+    except (ConfigError, ArtifactError, SceneError, ValueError) as err:
         print(f"caliper-cell sim: {err}", file=sys.stderr)
         return 2
 
-    if args.paper_scenes:
-        scenes = list(zip(PAPER_SCENES, PAPER_SCENE_SEEDS))
-    elif args.parts:
-        scenes = [(tuple(c.strip() for c in args.parts.split(",") if c.strip()), args.seed)]
-    else:
-        scenes = [(PAPER_SCENES[args.seed % 3], PAPER_SCENE_SEEDS[args.seed % 3] + args.seed // 3)]
     run_dir = new_run_dir(args.runs_dir, "sim")
     cycles: list[dict] = []
     video = SceneRecorder(args.record) if args.record else None
@@ -100,7 +100,7 @@ def run(args: argparse.Namespace) -> int:
                 print(f"caliper-cell sim: {err}", file=sys.stderr)
                 return 2
         for k, (classes, seed) in enumerate(scenes):
-            print(f"scene {k + 1}/{len(scenes)} (seed {seed}): {', '.join(classes)}")
+            print(scene_header(k, len(scenes), classes, seed, args.config))
             try:
                 scene = build_sim_scene(classes, seed, config)
             except SceneError as err:
@@ -115,7 +115,8 @@ def run(args: argparse.Namespace) -> int:
             runner = CellRunner(devices, config, RunRecorder(run_dir, scene=k))
             if video is not None:
                 video.attach(scene.world, runner, arm)
-            summaries.append(runner.run())
+            summaries.append(dict(runner.run(), seed=seed, classes=list(classes),
+                                  reproduce=reproduce_commands(classes, seed, args.config)[0]))
             cycles.extend(runner.rec.cycles)
             if summaries[-1]["final_state"] == "STOPPED":
                 break
@@ -133,6 +134,16 @@ def run(args: argparse.Namespace) -> int:
     return 0 if summary["final_state"] == "DONE" else 1
 
 
+def scene_header(k: int, n: int, classes, seed: int, config_path=None) -> str:
+    """The lines printed before scene k of n: its seed and classes, and the commands that rebuild it."""
+    from cell.sim_cell import reproduce_commands
+
+    sim_cmd, scene_cmd = reproduce_commands(classes, seed, config_path)
+    return (f"scene {k + 1}/{n} (seed {seed}): {', '.join(classes)}\n"
+            f"  rebuild it: {sim_cmd}\n"
+            f"          or: {scene_cmd}")
+
+
 def merge_summaries(summaries: list[dict], run_dir: Path, **extra) -> dict:
     """One summary over several scenes (the paper's deployment test)."""
     def total(key):
@@ -143,6 +154,8 @@ def merge_summaries(summaries: list[dict], run_dir: Path, **extra) -> dict:
     return {
         "scenes": len(summaries), "parts_total": total("parts_total"), "pointed": total("pointed"),
         "identified": total("identified"), "wrong": total("wrong"), "not_sure": total("not_sure"),
+        "second_looks": total("second_looks"), "second_look_resolved": total("second_look_resolved"),
+        "second_looks_skipped": total("second_looks_skipped"),
         "missed": total("parts_total") - total("identified") - total("wrong") - total("not_sure"),
         "pointing_error_mm_max": max(errors) if errors else None,
         "pointing_error_mm_median": float(np.median(errors)) if errors else None,
@@ -170,7 +183,8 @@ def _mm(value: float | None) -> str:
 
 def print_summary(summary: dict) -> None:
     print(f"identified {summary['identified']}/{summary['parts_total']}, wrong {summary['wrong']}, "
-          f"not sure {summary['not_sure']}; pointing error median {_mm(summary['pointing_error_mm_median'])} mm, "
+          f"not sure {summary['not_sure']} (second looks {summary['second_looks']}, "
+          f"{summary['second_look_resolved']} made sure); pointing error median {_mm(summary['pointing_error_mm_median'])} mm, "
           f"max {_mm(summary['pointing_error_mm_max'])} mm; limit violations {summary['limit_violations']}; "
           f"faults {len(summary['faults'])}")
     print(f"run directory: {summary['run_dir']}")
