@@ -72,21 +72,21 @@ def _world_kwargs(config: CellConfig, resolution: tuple[int, int] | None) -> dic
 
 
 def build_sim_scene(classes: Sequence[str], seed: int, config: CellConfig,
-                    resolution: tuple[int, int] | None = None) -> Scene:
+                    resolution: tuple[int, int] | None = None, drop: str = "stable", touching: bool = False) -> Scene:
     """A settled scene for a dry run: the robot with its factory calibration, at home.
 
     `caliper-cell sim` and `caliper-cell scene` both build their scenes here, so one
     (classes, seed) gives the same settled parts through either command (the resolution does
     not change the physics). No classes gives the empty table. The truths' visible fractions
     are left None (sim.scenes.visible_fractions computes them, and stops the parts' last creep
-    while doing so: call it after reading the poses)."""
+    while doing so: call it after reading the poses). `drop` / `touching`: see sim.scenes.generate_scene."""
     world_kwargs = _world_kwargs(config, resolution)
     if not classes:
         world = build_world(WorldSpec(**world_kwargs))
         world.set_arm_q(config.home_q)
         return Scene(world=world, seed=seed)
     return generate_scene(classes, np.random.default_rng(seed), seed=seed, home_q=config.home_q,
-                          with_visibility=False, **world_kwargs)
+                          with_visibility=False, drop=drop, touching=touching, **world_kwargs)
 
 
 def scene_plan(parts: str | None, seed: int | None, paper_scenes: bool = False) -> list[tuple[tuple[str, ...], int]]:

@@ -24,6 +24,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--config", type=Path, default=None,
                    help="cell TOML (robot, home pose, TCP; default: the built-in defaults), as for `caliper-cell sim`")
     p.add_argument("--resolution", default="1280x720", help="wrist camera WxH, 16:9 (default 1280x720)")
+    p.add_argument("--drop", choices=("stable", "random"), default="stable",
+                   help="stable: every part in its most stable pose (default); random: each part dropped at a random "
+                        "orientation and settled by physics (gear hub up or down, nut on either face)")
+    p.add_argument("--touching", action="store_true", help="place some parts against a neighbour (0-1 mm gap)")
     p.add_argument("--no-noise", action="store_true", help="save clean renders (no depth-noise model)")
     p.add_argument("--out", type=Path, default=Path("runs/scene"),
                    help="output folder (default runs/scene): rgb/, depth/ (16-bit mm), instance_ids/, "
@@ -54,7 +58,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         config = load_config(args.config) if args.config else CellConfig()
         [(classes, seed)] = scene_plan(args.parts, args.seed)
-        scene = build_sim_scene(classes, seed, config, resolution=parse_resolution(args.resolution))
+        scene = build_sim_scene(classes, seed, config, resolution=parse_resolution(args.resolution),
+                                drop=args.drop, touching=args.touching)
     except ValueError as err:              # ConfigError, SceneError
         raise SystemExit(f"caliper-cell scene: {err}") from err
     poses = [t.T_world_part for t in scene.truths]      # as settled, before the visibility renders

@@ -28,6 +28,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="scene seed: with --parts the scene's seed (default 0); with --paper-scenes the first of "
                         "three (see there); alone, the paper's part set (S mod 3) + 1 settled with seed S "
                         "(default: paper scene 1, seed 101). Each scene prints the command that rebuilds it")
+    p.add_argument("--drop", choices=("stable", "random"), default="stable",
+                   help="stable: every part in its most stable pose (default); random: each part dropped at a random "
+                        "orientation and settled by physics (gear hub up or down, nut on either face)")
+    p.add_argument("--touching", action="store_true", help="place some parts against a neighbour (0-1 mm gap)")
     p.add_argument("--inventory", default=None, help="inventory directory (default: config / shipped)")
     p.add_argument("--calibration", default=None, help="hand-eye calibration file (default: config / shipped)")
     p.add_argument("--speed", type=float, default=None, help="speed fraction 0 < f <= 1 (default: config)")
@@ -102,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
         for k, (classes, seed) in enumerate(scenes):
             print(scene_header(k, len(scenes), classes, seed, args.config))
             try:
-                scene = build_sim_scene(classes, seed, config)
+                scene = build_sim_scene(classes, seed, config, drop=args.drop, touching=args.touching)
             except SceneError as err:
                 print(f"caliper-cell sim: {err}", file=sys.stderr)
                 return 2
