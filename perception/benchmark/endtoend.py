@@ -25,7 +25,7 @@ import time
 from collections import Counter
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import TYPE_CHECKING, Iterable, Sequence
 
 import numpy as np
 from tqdm import tqdm
@@ -34,6 +34,9 @@ from perception.benchmark.dataset import ImageTier, Instance
 from perception.benchmark.layout import LayoutError
 from perception.benchmark.metrics import mask_iou_matrix
 from perception.frames import Detection, RGBDFrame
+
+if TYPE_CHECKING:
+    from perception.recognizer import Recognition, Recognizer
 
 IOU_THR = 0.5
 MISSED = "missed"          # the confusion column of an instance no recognition matched
@@ -192,12 +195,13 @@ def _box_xyxy(mask: np.ndarray) -> np.ndarray:
     return np.array([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1], np.float64)
 
 
-def _extents(recognition) -> tuple[float, float] | None:
+def _extents(recognition: Recognition) -> tuple[float, float] | None:
     ext = recognition.extents_m
     return None if ext is None else (float(ext[0]), float(ext[1]))
 
 
-def gt_mask_recognitions(recognizer, frame: RGBDFrame, instances: Sequence[Instance]) -> list:
+def gt_mask_recognitions(recognizer: Recognizer, frame: RGBDFrame,
+                         instances: Sequence[Instance]) -> list[Recognition | None]:
     """The recognition of each instance's annotated mask (recognize_detections), None where the
     recognizer skips the mask (no crop can be made). One batched call; when the recognizer
     skips some, each mask is recognised alone so that answers stay with their instances."""
@@ -211,7 +215,7 @@ def gt_mask_recognitions(recognizer, frame: RGBDFrame, instances: Sequence[Insta
     return [s[0] if s else None for s in singles]
 
 
-def score_endtoend(recognizer, tier: ImageTier | str | Path, iou_thr: float = IOU_THR, progress: bool = True,
+def score_endtoend(recognizer: Recognizer, tier: ImageTier | str | Path, iou_thr: float = IOU_THR, progress: bool = True,
                    desc: str = "end-to-end Test") -> EndToEndResult:
     """Run `recognizer.recognize` (a perception.Recognizer, any inventory) on every image of
     `tier` (an ImageTier, or a path for `open_test_tier`), match and score as the module
@@ -220,7 +224,7 @@ def score_endtoend(recognizer, tier: ImageTier | str | Path, iou_thr: float = IO
         tier = open_test_tier(tier)
     records: list[InstanceRecord] = []
     n_rec = n_unmatched = 0
-    timing = Counter()
+    timing: Counter[str] = Counter()
     for rec in tqdm(tier.records, desc=desc, disable=not progress):
         t0 = time.perf_counter()
         frame = tier.frame(rec)
