@@ -2,7 +2,8 @@
 
 Turntable: a static D455 on a tripod looks at a rotating platform (no arm in that world), as
 the paper's TV1 captures do. The platform turns kinematically (exact angles, no slip); the part
-rides on it at its resting pose.
+rides on it in each of its stable poses in turn (sim.parts.stable_poses: a gear hub up, then hub
+down; a flange nut flange down, then up), as an operator turns it over halfway through.
 Board: a flat textured target lying face up on the table (for hand-eye calibration).
 """
 from __future__ import annotations
@@ -47,30 +48,52 @@ def board_on_table(image: np.ndarray, width_m: float, height_m: float,
 
 @dataclass
 class Turntable:
-    """A turntable world holding one part, with its static camera."""
+    """A turntable world holding one part, with its static camera. `T_platform_parts[p]` is the
+    part resting on the platform (frame on the platform top, z up) at angle 0 in stable pose p;
+    `T_platform_part0` is pose 0's."""
 
     world: SimWorld
     camera: SimCamera
-    T_platform_part0: np.ndarray     # the part on the platform at angle 0
+    T_platform_part0: np.ndarray     # the part on the platform at angle 0 (most stable pose)
+    T_platform_parts: tuple[np.ndarray, ...] = ()
+    pose_labels: tuple[str, ...] = ()
 
-    def set_angle(self, angle_rad: float) -> None:
-        """Turn the platform (and the part on it) to `angle_rad` about the vertical axis."""
+    def __post_init__(self) -> None:
+        if not self.T_platform_parts:
+            self.T_platform_parts = (self.T_platform_part0,)
+
+    def set_angle(self, angle_rad: float, pose: int = 0) -> None:
+        """Turn the platform (and the part on it, lying in stable pose `pose`) to `angle_rad`
+        about the vertical axis."""
+        if not 0 <= pose < len(self.T_platform_parts):
+            raise ValueError(f"pose must be in [0, {len(self.T_platform_parts)}), got {pose}")
         w = self.world
         w.data.qpos[w.model.jnt_qposadr[w.model.joint("turntable").id]] = angle_rad
         T_world_platform = make_T(rot_z(angle_rad), PLATFORM_CENTRE + np.array([0, 0, PLATFORM_HEIGHT_M]))
-        w.set_part_pose(0, T_world_platform @ self.T_platform_part0)
+        w.set_part_pose(0, T_world_platform @ self.T_platform_parts[pose])
         mujoco.mj_forward(w.model, w.data)
 
+    def pose_of_frame(self, k: int, n_frames: int) -> int:
+        """The stable pose frame k of n shows: the frames are split evenly over the poses, in order."""
+        return k * len(self.T_platform_parts) // n_frames
+
     def frames(self, n_frames: int = 300, revolutions: float = 2.0, fps: float = 5.0) -> Iterator[RGBDFrame]:
-        """`n_frames` captures over `revolutions` turns (TV1: 300 frames, two revolutions)."""
+        """`n_frames` captures over `revolutions` turns (TV1: 300 frames, two revolutions), split
+        evenly over the part's stable poses (a gear: one revolution hub up, one hub down). The
+        platform angle runs on through the split. meta: turntable_angle_rad, stable_pose (index),
+        stable_pose_label, T_world_part."""
         if n_frames <= 0:
             raise ValueError("n_frames must be positive")
         for k in range(n_frames):
             angle = 2 * np.pi * revolutions * k / n_frames
-            self.set_angle(angle)
+            pose = self.pose_of_frame(k, n_frames)
+            self.set_angle(angle, pose)
             self.world.data.time = k / fps
             frame = self.camera.capture()
             frame.meta["turntable_angle_rad"] = angle
+            frame.meta["stable_pose"] = pose
+            if self.pose_labels:
+                frame.meta["stable_pose_label"] = self.pose_labels[pose]
             frame.meta["T_world_part"] = self.world.part_pose(0)
             yield frame
 
@@ -80,8 +103,9 @@ def build_turntable(cls: str, rng: np.random.Generator, resolution: tuple[int, i
                     noise: DepthNoiseModel | None = DepthNoiseModel(),
                     lighting: Lighting | None = None) -> Turntable:
     """The onboarding rig for one part of class `cls`: camera `distance_m` from the platform
-    centre at `elevation_deg` above the table, looking at the part."""
-    from sim.parts import get_part, rest_height
+    centre at `elevation_deg` above the table, looking at the part, which lies on the platform in
+    each of its stable poses in turn (sim.parts.stable_poses)."""
+    from sim.parts import get_part, rest_height, stable_poses
 
     intr = d455.d455_intrinsics(*resolution)
     top = PLATFORM_CENTRE + np.array([0, 0, PLATFORM_HEIGHT_M])
@@ -96,6 +120,8 @@ def build_turntable(cls: str, rng: np.random.Generator, resolution: tuple[int, i
                 f'pos="0 {num(PLATFORM_RADIUS_M - 0.035)} {num(PLATFORM_HEIGHT_M + 0.0005)}" rgba="0.9 0.9 0.9 1" '
                 f'contype="0" conaffinity="0"/></body>')
     T_platform_part0 = make_T(p=(0.0, 0.0, rest_height(get_part(cls))))
+    poses = stable_poses(get_part(cls))
+    T_platform_parts = (T_platform_part0,) + tuple(p.T_table_part() for p in poses[1:])
     spec = WorldSpec(with_arm=False, resolution=resolution,
                      parts=(PartPlacement(cls, make_T(p=top) @ T_platform_part0),),
                      lighting=lighting or workcell_lighting(), extra_bodies=platform, extra_cameras=cam,
@@ -103,6 +129,7 @@ def build_turntable(cls: str, rng: np.random.Generator, resolution: tuple[int, i
     world = build_world(spec)
     camera = SimCamera(world, rng, camera=TURNTABLE_CAMERA, noise=noise)
     camera.start()
-    table = Turntable(world=world, camera=camera, T_platform_part0=T_platform_part0)
+    table = Turntable(world=world, camera=camera, T_platform_part0=T_platform_part0,
+                      T_platform_parts=T_platform_parts, pose_labels=tuple(p.label for p in poses))
     table.set_angle(0.0)
     return table

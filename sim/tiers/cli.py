@@ -16,6 +16,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--only", default=None, help=f"comma-separated subset of {','.join(TIER_CHOICES)}")
     p.add_argument("--tv1-frames", type=int, default=None, help="override frames per turntable video (300)")
+    p.add_argument("--drop", choices=("stable", "random"), default="stable",
+                   help="workcell scenes (RLI12, SI10, Test): stable = every part in its most stable pose (default); "
+                        "random = each part dropped at a random orientation and settled by physics")
+    p.add_argument("--touching", action="store_true", help="workcell scenes: some parts against a neighbour")
     p.add_argument("--report", type=Path, default=None)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=main)
@@ -28,6 +32,7 @@ def main(args: argparse.Namespace) -> int:
     cfg = TierConfig.quick_config(args.seed) if args.quick else TierConfig.full(args.seed)
     if args.tv1_frames:
         cfg = cfg.with_(tv1_frames=args.tv1_frames)
+    cfg = cfg.with_(drop=args.drop, touching=args.touching)
     tiers = tuple(args.only.split(",")) if args.only else TIER_CHOICES
     bad = [t for t in tiers if t not in TIER_CHOICES]
     if bad:
@@ -39,5 +44,6 @@ def main(args: argparse.Namespace) -> int:
         from perception.benchmark.layout import write_json
 
         write_json(args.report, {"out": str(out), "tiers": list(tiers), "seed": args.seed, "quick": cfg.quick,
+                                 "drop": cfg.drop, "touching": cfg.touching,
                                  "timing_s": m["timing_s"], "n_files": len(m["files"])})
     return 0

@@ -9,7 +9,9 @@ import numpy as np
 
 from sim.parts import PROBE_CLASSES, TRAINING_CLASSES
 
-GENERATOR_VERSION = 1
+# 2: TV1 and RENDER360 show every stable pose (sim.parts.stable_poses); workcell units carry
+#    drop / touching and per-instance stable_pose and T_world_part.
+GENERATOR_VERSION = 2
 # Seed-stream index of each tier: every image draws from SeedSequence([seed, tier, unit, ...]),
 # so no two tiers (or units) share a random stream.
 TIER_STREAM = {"TV1": 1, "RENDER360": 2, "RLI12": 3, "BV2": 4, "SI10": 5, "Test": 6}
@@ -45,7 +47,15 @@ class TierConfig:
     test_composition: tuple[tuple[int, int], ...] = TEST_COMPOSITION
     test_per_probe: int = 30
     quick: bool = False
+    drop: str = "stable"                                # RLI12 / SI10 / Test scenes: sim.scenes.DROP_MODES
+    touching: bool = False                              # ... some parts against a neighbour
     extra: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        from sim.scenes import DROP_MODES
+
+        if self.drop not in DROP_MODES:
+            raise ValueError(f"TierConfig.drop must be one of {', '.join(DROP_MODES)}, got {self.drop!r}")
 
     @classmethod
     def full(cls, seed: int = 0) -> "TierConfig":

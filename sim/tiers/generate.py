@@ -89,7 +89,9 @@ def _write_frame(unit: _Unit, tier_dir: Path, stem: str, rgb: np.ndarray, depth:
 
 
 def _annotate(unit: _Unit, image_id: int, ids: np.ndarray, classes, cat_id: dict, only: set[int] | None = None,
-              **attrs) -> int:
+              per_instance: list[dict] | None = None, **attrs) -> int:
+    """COCO annotations of the parts visible in `ids`; `attrs` go to every one, `per_instance[k]`
+    to part k's."""
     n = 0
     for k, cls in enumerate(classes):
         if only is not None and k not in only:
@@ -97,10 +99,30 @@ def _annotate(unit: _Unit, image_id: int, ids: np.ndarray, classes, cat_id: dict
         m = ids == k
         if not m.any():
             continue
+        own = per_instance[k] if per_instance is not None else {}
         unit.annotations.append(L.coco_annotation(len(unit.annotations), image_id, cat_id[cls], m,
-                                                  instance=k, **attrs))
+                                                  instance=k, **attrs, **own))
         n += 1
     return n
+
+
+def _truth_attrs(truths) -> list[dict]:
+    """Per part: its stable pose (index into sim.parts.stable_poses, label) and settled T_world_part."""
+    from sim.parts import get_part, stable_poses
+
+    out = []
+    for t in truths:
+        label = stable_poses(get_part(t.cls))[t.stable_pose].label if t.stable_pose is not None else None
+        out.append({"stable_pose": t.stable_pose, "stable_pose_label": label,
+                    "T_world_part": np.asarray(t.T_world_part).tolist()})
+    return out
+
+
+def _pose_params(cls: str) -> list[list]:
+    """The stable poses a class is onboarded in (label, height mm): part of TV1/RENDER360 cache keys."""
+    from sim.parts import STABLE_MIN_TIP_DEG, get_part, stable_poses
+
+    return [[p.label, round(p.height * 1e3, 4), STABLE_MIN_TIP_DEG] for p in stable_poses(get_part(cls))]
 
 
 # ---------------------------------------------------------------- tiers
@@ -111,7 +133,8 @@ def _tv1(root: Path, cfg: TierConfig, cat_id: dict, progress: bool) -> dict:
     recs = {}
     for ci, cls in enumerate(tqdm(cfg.training, desc="TV1 turntable videos", disable=not progress)):
         params = {"class": cls, "seed": [cfg.seed, ci], "res": cfg.tv1_resolution, "n": cfg.tv1_frames,
-                  "rev": cfg.tv1_revolutions, "dist": cfg.tv1_distance_m, "elev": cfg.tv1_elevation_deg}
+                  "rev": cfg.tv1_revolutions, "dist": cfg.tv1_distance_m, "elev": cfg.tv1_elevation_deg,
+                  "poses": _pose_params(cls)}
 
         def work(unit: _Unit, cls=cls, ci=ci) -> None:
             d = root / "TV1" / cls
@@ -126,8 +149,11 @@ def _tv1(root: Path, cfg: TierConfig, cat_id: dict, progress: bool) -> dict:
                 unit.images.append({"id": k, "file_name": rgb_rel, "depth_file": depth_rel,
                                     "width": fr.intrinsics.width, "height": fr.intrinsics.height,
                                     "timestamp_s": fr.timestamp,
-                                    "turntable_angle_deg": float(np.rad2deg(fr.meta["turntable_angle_rad"]))})
-                _annotate(unit, k, fr.meta["instance_ids"], [cls], cat_id, gt_only=True)
+                                    "turntable_angle_deg": float(np.rad2deg(fr.meta["turntable_angle_rad"])),
+                                    "stable_pose": fr.meta["stable_pose"],
+                                    "stable_pose_label": fr.meta["stable_pose_label"]})
+                _annotate(unit, k, fr.meta["instance_ids"], [cls], cat_id, gt_only=True,
+                          stable_pose=fr.meta["stable_pose"])
             table.world.close()
         recs[cls], _ = _run_unit(root, "TV1", cls, params, work)
     for cls, rec in recs.items():
@@ -135,18 +161,30 @@ def _tv1(root: Path, cfg: TierConfig, cat_id: dict, progress: bool) -> dict:
                     {"tier": "TV1", "class": cls, "note": "masks are simulator ground truth, for checking the "
                      "onboarding masks only; onboarding does not read them"})
         L.write_json(root / "TV1" / cls / "video.json", {"class": cls, "n_frames": cfg.tv1_frames,
-                                                         "revolutions": cfg.tv1_revolutions, "fps": 5.0})
+                                                         "revolutions": cfg.tv1_revolutions, "fps": 5.0,
+                                                         "stable_poses": _video_poses(cls, cfg.tv1_frames)})
     return recs
+
+
+def _video_poses(cls: str, n_frames: int) -> list[dict]:
+    """video.json's stable_poses: per pose its index, label and frame range [first, last + 1)."""
+    from sim.parts import get_part, stable_poses
+
+    poses = stable_poses(get_part(cls))
+    bounds = [k * n_frames // len(poses) for k in range(len(poses) + 1)]   # as sim.rigs.Turntable splits them
+    return [{"index": p.index, "label": p.label, "frames": [bounds[p.index], bounds[p.index + 1]]} for p in poses]
 
 
 def _render360(root: Path, cfg: TierConfig, progress: bool) -> dict:
     from sim.tiers.views import reconstruction_views
 
     recs = {}
-    n_views = len(cfg.render_elevations_deg) * cfg.render_azimuths
+    from sim.parts import get_part, stable_poses
+
     for ci, cls in enumerate(tqdm(cfg.training, desc="RENDER360 reconstruction views", disable=not progress)):
         params = {"class": cls, "elev": cfg.render_elevations_deg, "az": cfg.render_azimuths,
-                  "size": cfg.render_size_px}
+                  "size": cfg.render_size_px, "poses": _pose_params(cls)}
+        n_views = len(cfg.render_elevations_deg) * cfg.render_azimuths * len(stable_poses(get_part(cls)))
 
         def work(unit: _Unit, cls=cls) -> None:
             d = root / "RENDER360" / cls
@@ -177,7 +215,7 @@ def _workcell_image(root: Path, cfg: TierConfig, tier: str, idx: int, classes: l
         rng = unit_rng(cfg.seed, tier, idx, attempt)
         try:
             scene = generate_scene(classes, rng, resolution=cfg.resolution, randomise_lighting=True,
-                                   with_visibility=False)
+                                   with_visibility=False, drop=cfg.drop, touching=cfg.touching)
             break
         except SceneError:
             continue
@@ -189,10 +227,11 @@ def _workcell_image(root: Path, cfg: TierConfig, tier: str, idx: int, classes: l
     stem = f"{idx:06d}"
     tier_dir = root / tier
     rgb_rel, depth_rel = _write_frame(unit, tier_dir, stem, fr.rgb, fr.depth)
-    n = _annotate(unit, image_id, fr.meta["instance_ids"], classes, cat_id, clutter=len(classes))
+    n = _annotate(unit, image_id, fr.meta["instance_ids"], classes, cat_id, per_instance=_truth_attrs(scene.truths),
+                  clutter=len(classes))
     unit.images.append({"id": image_id, "file_name": rgb_rel, "depth_file": depth_rel, "width": fr.intrinsics.width,
                         "height": fr.intrinsics.height, "seed": [cfg.seed, idx, attempt], "n_parts": len(classes),
-                        "n_annotated": n})
+                        "n_annotated": n, "drop": cfg.drop, "touching": cfg.touching})
     scene.world.close()
 
 
@@ -200,7 +239,8 @@ def _image_tier(root: Path, cfg: TierConfig, tier: str, class_lists: list[list[s
                 progress: bool) -> list[dict]:
     recs = []
     for idx, classes in enumerate(tqdm(class_lists, desc=f"{tier} workcell images", disable=not progress)):
-        params = {"classes": classes, "seed": [cfg.seed, idx], "res": cfg.resolution}
+        params = {"classes": classes, "seed": [cfg.seed, idx], "res": cfg.resolution, "drop": cfg.drop,
+                  "touching": cfg.touching}
         rec, _ = _run_unit(root, tier, f"{idx:06d}", params,
                            lambda unit, idx=idx, classes=classes: _workcell_image(root, cfg, tier, idx, classes,
                                                                                   cat_id, unit, idx))
@@ -262,13 +302,14 @@ def _si10(root: Path, cfg: TierConfig, cat_id: dict, progress: bool) -> list[dic
     recs = []
     for pi, probe in enumerate(tqdm(cfg.probes, desc="SI10 enrollment images", disable=not progress)):
         params = {"probe": probe, "seed": [cfg.seed, pi], "n": cfg.si_per_probe, "res": cfg.resolution,
-                  "dist": cfg.si_distance_m, "tilt": cfg.si_tilt_deg}
+                  "dist": cfg.si_distance_m, "tilt": cfg.si_tilt_deg, "drop": cfg.drop, "touching": cfg.touching}
 
         def work(unit: _Unit, pi=pi, probe=probe) -> None:
             for k in range(cfg.si_per_probe):
                 # a fresh drop per image: the part's pose on the table varies as in casual captures
                 rng = unit_rng(cfg.seed, "SI10", pi, k)
-                scene = generate_scene([probe], rng, resolution=cfg.resolution, with_visibility=False)
+                scene = generate_scene([probe], rng, resolution=cfg.resolution, with_visibility=False,
+                                       drop=cfg.drop, touching=cfg.touching)
                 world = scene.world
                 target = scene.truths[0].T_world_part[:3, 3]
                 q, view = random_wrist_view(world, target, rng, cfg.si_distance_m, cfg.si_tilt_deg)
@@ -279,12 +320,13 @@ def _si10(root: Path, cfg: TierConfig, cat_id: dict, progress: bool) -> list[dic
                 fr = cam.capture()
                 image_id = pi * 1000 + k
                 rgb_rel, depth_rel = _write_frame(unit, root / "SI10", f"{probe}_{k:03d}", fr.rgb, fr.depth)
-                n = _annotate(unit, image_id, fr.meta["instance_ids"], [probe], cat_id, **view)
+                n = _annotate(unit, image_id, fr.meta["instance_ids"], [probe], cat_id,
+                              per_instance=_truth_attrs(scene.truths), **view)
                 if n == 0:
                     raise RuntimeError(f"SI10 {probe} view {k} does not see the part; check the aiming")
                 unit.images.append({"id": image_id, "file_name": rgb_rel, "depth_file": depth_rel,
                                     "width": fr.intrinsics.width, "height": fr.intrinsics.height,
-                                    "probe": probe, **view})
+                                    "probe": probe, "drop": cfg.drop, "touching": cfg.touching, **view})
                 world.close()
         rec, _ = _run_unit(root, "SI10", probe, params, work)
         recs.append(rec)

@@ -89,11 +89,13 @@ def render_intrinsics(size_px: int, hfov_deg: float = 30.0) -> Intrinsics:
 def reconstruction_views(cls: str, elevations_deg: tuple[float, ...], n_azimuth: int, size_px: int
                          ) -> Iterator[tuple[dict, np.ndarray, np.ndarray]]:
     """Clean views of one part at rest at the world origin on a plain grey table, studio light:
-    yields ({"elevation_deg", "azimuth_deg", "distance_m"}, rgb uint8 (S, S, 3), mask bool (S, S))
-    over elevation bands x azimuths."""
-    from sim.parts import get_part, part_mesh, rest_height
+    yields ({"stable_pose", "stable_pose_label", "elevation_deg", "azimuth_deg", "distance_m"},
+    rgb uint8 (S, S, 3), mask bool (S, S)) for each stable pose of the part (sim.parts.stable_poses,
+    in order) x elevation bands x azimuths."""
+    from sim.parts import get_part, part_mesh, rest_height, stable_poses
 
     spec = get_part(cls)
+    poses = stable_poses(spec)
     radius = float(np.max(np.linalg.norm(part_mesh(spec).vertices, axis=1)))
     intr = render_intrinsics(size_px)
     distance = radius * intr.fx / (0.42 * size_px)          # the part spans ~85 % of the image
@@ -103,21 +105,33 @@ def reconstruction_views(cls: str, elevations_deg: tuple[float, ...], n_azimuth:
                                   lighting=studio_lighting(), workcell=Workcell(PLAIN_GREY, PLAIN_GREY, with_walls=False),
                                   extra_cameras=cam, extra_camera_intrinsics={RENDER_CAMERA: intr}))
     body = world.model.body("render_cam_body").id
-    centre = T_world_part[:3, 3]
     try:
-        for el in elevations_deg:
-            for k in range(n_azimuth):
-                az = 2 * np.pi * k / n_azimuth
-                e = np.deg2rad(el)
-                eye = centre + distance * np.array([np.cos(e) * np.cos(az), np.cos(e) * np.sin(az), np.sin(e)])
-                T = aim(eye, centre, az + np.pi / 2)
-                from sim.mjcf import quat_from_R
-
-                world.model.body_pos[body] = T[:3, 3]
-                world.model.body_quat[body] = quat_from_R(T[:3, :3])
-                mujoco.mj_forward(world.model, world.data)
-                rgb, _, ids = world.render(RENDER_CAMERA, depth=False, segmentation=True)
-                yield ({"elevation_deg": float(el), "azimuth_deg": float(np.rad2deg(az)), "distance_m": float(distance)},
-                       rgb, ids == 0)
+        for pose in poses:
+            if pose.index:
+                T_world_part = pose.T_table_part()
+                world.set_part_pose(0, T_world_part)
+            centre = T_world_part[:3, 3]
+            yield from _views_around(world, body, centre, distance, elevations_deg, n_azimuth,
+                                     {"stable_pose": pose.index, "stable_pose_label": pose.label})
     finally:
         world.close()
+
+
+def _views_around(world: SimWorld, body: int, centre: np.ndarray, distance: float, elevations_deg: tuple[float, ...],
+                  n_azimuth: int, info: dict) -> Iterator[tuple[dict, np.ndarray, np.ndarray]]:
+    """Render RENDER_CAMERA (carried by `body`) from `distance` m around `centre` (world) over the
+    elevation bands x azimuths; yields (info + view angles, rgb, part-0 mask)."""
+    from sim.mjcf import quat_from_R
+
+    for el in elevations_deg:
+        for k in range(n_azimuth):
+            az = 2 * np.pi * k / n_azimuth
+            e = np.deg2rad(el)
+            eye = centre + distance * np.array([np.cos(e) * np.cos(az), np.cos(e) * np.sin(az), np.sin(e)])
+            T = aim(eye, centre, az + np.pi / 2)
+            world.model.body_pos[body] = T[:3, 3]
+            world.model.body_quat[body] = quat_from_R(T[:3, :3])
+            mujoco.mj_forward(world.model, world.data)
+            rgb, _, ids = world.render(RENDER_CAMERA, depth=False, segmentation=True)
+            yield ({**info, "elevation_deg": float(el), "azimuth_deg": float(np.rad2deg(az)),
+                    "distance_m": float(distance)}, rgb, ids == 0)
