@@ -314,9 +314,11 @@ class CellRunner:
             look.decision = replace(self._judge([fused])[0], index=look.home.index)
             if look.decision.sure:
                 look.status = "resolved"
-                c.target, c.target_frame, c.target_T_base_flange = look.decision, look.frame, look.T_base_flange
                 self.log(f"cycle {c.index}: second look: {home.fine_class} (not sure) -> "
                          f"{fused.fine_class}, sure (posterior {look.decision.posterior:.2f})")
+                if self.cfg.selection_policy == "requested_class" and fused.fine_class != self.cfg.requested_class:
+                    return "skip"                # sure now, and not the class asked for
+                c.target, c.target_frame, c.target_T_base_flange = look.decision, look.frame, look.T_base_flange
                 return "ok"
             look.status, look.reason = "not_sure", look.decision.why_not
         self.log(f"cycle {c.index}: {home.fine_class} still not sure after a second look: {look.reason}")
@@ -471,16 +473,13 @@ class CellRunner:
 
     def _next_look(self) -> _Look | None:
         """A second look for the most confident not-sure part of this capture that has not had
-        one this run (under requested_class: one that may be the requested class), or None."""
+        one this run, or None. Under requested_class every not-sure part may be the class asked
+        for (a part cut by the border may be anything), so each gets its look."""
         c = self._cycle
         if not self.cfg.second_look:
             return None
         for j in sorted((j for j in c.judgements if not j.sure and j.index not in c.tried),
                         key=lambda j: -j.posterior):
-            if self.cfg.selection_policy == "requested_class":
-                top2 = sorted(j.recognition.scores, key=j.recognition.scores.get, reverse=True)[:2]
-                if self.cfg.requested_class not in top2:
-                    continue
             p = self._point(j)
             if p is None or self._looked_at(p) is not None:
                 continue

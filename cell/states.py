@@ -3,23 +3,25 @@
     INIT -> HOME -> CAPTURE -> CLASSIFY -> SELECT -> BACKPROJECT -> PLAN -> HOVER -> DROP
          -> RETURN_HOME -> CAPTURE (next part) ... -> DONE
     SELECT --look_again--> LOOK_AGAIN -> CAPTURE_AGAIN -> CLASSIFY_AGAIN --ok--> BACKPROJECT ...
-                           (skip: SELECT)                (still_not_sure: SELECT)
+                           (skip: SELECT)                (still_not_sure, skip: SELECT)
     any state --fault--> FAULT --recovered--> HOME      any state --stop--> STOPPED
 
 The second look (cell/second_look.py): when SELECT finds no sure part but a not-sure one that
 has not had its second look this run, LOOK_AGAIN plans and checks a view centred over it (an
 unreachable view is a skipped second look: back to SELECT), CAPTURE_AGAIN moves there,
 captures and returns home, CLASSIFY_AGAIN recognises the second frame and decides over both
-views: sure -> BACKPROJECT (point at it from the second view's mask), still not sure -> SELECT
-(the next part). SELECT ends the run (none_sure -> DONE) only when every part left is not sure
-and has had its second look.
+views: sure -> BACKPROJECT (point at it from the second view's mask); still not sure -> SELECT
+(the next part); sure but not the class asked for (requested_class policy) -> skip -> SELECT.
+SELECT ends the run (none_sure -> DONE) only when every part left is not sure and has had its
+second look.
 
 Events: "ok" (the state's work succeeded), "retry" (try the same state again), "empty" (no part
 on the table), "none_sure" (parts seen but none the cell is sure of / may point at, and none
 left to look at again), "look_again" (a not-sure part gets its second look), "still_not_sure"
-(not sure after the second look either), "skip" (this target or view cannot be reached: try the
-next one), "finished" (the selection policy is satisfied), "fault", "recovered", "stop"
-(operator / Ctrl-C), "give_up" (too many faults). A fault during FAULT's own recovery stops the cell.
+(not sure after the second look either), "skip" (this target or view cannot be reached, or is
+not the class asked for: try the next one), "finished" (the selection policy is satisfied),
+"fault", "recovered", "stop" (operator / Ctrl-C), "give_up" (too many faults). A fault during
+FAULT's own recovery stops the cell.
 """
 from __future__ import annotations
 
@@ -56,7 +58,7 @@ TRANSITIONS: dict[State, dict[str, State]] = {
     S.SELECT: {"ok": S.BACKPROJECT, "look_again": S.LOOK_AGAIN, "none_sure": S.DONE, **_ALWAYS},
     S.LOOK_AGAIN: {"ok": S.CAPTURE_AGAIN, "skip": S.SELECT, **_ALWAYS},
     S.CAPTURE_AGAIN: {"ok": S.CLASSIFY_AGAIN, **_ALWAYS},
-    S.CLASSIFY_AGAIN: {"ok": S.BACKPROJECT, "still_not_sure": S.SELECT, **_ALWAYS},
+    S.CLASSIFY_AGAIN: {"ok": S.BACKPROJECT, "still_not_sure": S.SELECT, "skip": S.SELECT, **_ALWAYS},
     S.BACKPROJECT: {"ok": S.PLAN, "skip": S.SELECT, **_ALWAYS},
     S.PLAN: {"ok": S.HOVER, "skip": S.SELECT, **_ALWAYS},
     S.HOVER: {"ok": S.DROP, **_ALWAYS},

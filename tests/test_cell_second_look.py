@@ -149,6 +149,34 @@ def test_an_unreachable_second_view_is_a_skipped_look_not_a_fault(tmp_path, reco
     assert scene.world.part_present(0)                                  # never pointed at
 
 
+def test_a_fault_on_the_way_to_the_second_view_recovers_and_looks_again(tmp_path, recognizer):
+    """A protective stop during the move to the second view: the look was cut short, so after the
+    recovery home it is not counted as the part's second look; the part gets it and is pointed at."""
+    runner, scene, devices, _ = run_placed(tmp_path, recognizer, [LEFT_EDGE])
+    devices.arm.inject_protective_stop(at_plan_time_s=0.5)        # the first plan executed: the view
+    summary = runner.run()
+    assert len(summary["faults"]) == 1 and "ProtectiveStop" in summary["faults"][0]["why"]
+    assert summary["final_state"] == "DONE" and summary["identified"] == 1
+    statuses = [k["status"] for k in looks_of(read_cycles(summary))]
+    assert statuses == ["interrupted", "resolved"] and summary["second_looks"] == 1
+    assert not scene.present()
+
+
+@pytest.mark.parametrize("requested", ["screw_g", "screw_h"])
+def test_requested_class_looks_again_and_points_only_at_that_class(tmp_path, recognizer, requested):
+    """The sure nut is not the class asked for; the screw cut by the border may be, so it gets its
+    second look and is screw_g: pointed at when screw_g was asked for, left alone (and not
+    reported as not sure: it is sure now) when screw_h was."""
+    config = CellConfig(selection_policy="requested_class", requested_class=requested)
+    runner, scene, _, _ = run_placed(tmp_path, recognizer, [("nut_g", -0.1, -0.45, 0.3), LEFT_EDGE], config)
+    summary = runner.run()
+    assert summary["final_state"] == "DONE" and summary["wrong"] == 0 and summary["faults"] == []
+    assert summary["second_looks"] == 1 and summary["second_look_resolved"] == 1 and summary["not_sure"] == 0
+    assert summary["identified"] == (requested == "screw_g")
+    assert scene.world.part_present(0)                                    # the nut stays
+    assert scene.world.part_present(1) is (requested != "screw_g")
+
+
 def test_second_look_distance_outside_the_depth_range_is_refused_with_the_line():
     from cell.config import ConfigError, parse_config
 
