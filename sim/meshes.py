@@ -171,6 +171,20 @@ class RestPose:
     normal_mesh: np.ndarray
 
 
+def _hull_faces(pts: np.ndarray) -> tuple[ConvexHull, float, np.ndarray]:
+    """Convex hull of points (N, 3), the points' largest extent (m), and per hull triangle the
+    index of its face: coplanar triangles (same outward normal and offset) share one."""
+    try:
+        hull = ConvexHull(pts)
+    except QhullError as err:
+        raise MeshError("cannot take the convex hull of the mesh; is it flat or degenerate?") from err
+    size = float(np.ptp(pts, axis=0).max())
+    eq = hull.equations
+    key = np.round(np.c_[eq[:, :3], eq[:, 3] / size] * 1e6).astype(np.int64)
+    _, group = np.unique(key, axis=0, return_inverse=True)
+    return hull, size, group
+
+
 def most_stable_rest(mesh: Mesh, com: np.ndarray, prefer_normal: Sequence[float] = (0.0, 0.0, -1.0),
                      tie_tol: float = 1e-6) -> RestPose:
     """The stable resting face of the convex hull with the lowest centre of mass.
@@ -182,15 +196,8 @@ def most_stable_rest(mesh: Mesh, com: np.ndarray, prefer_normal: Sequence[float]
     """
     pts = mesh.vertices
     com = np.asarray(com, dtype=np.float64)
-    try:
-        hull = ConvexHull(pts)
-    except QhullError as err:
-        raise MeshError("cannot take the convex hull of the mesh; is it flat or degenerate?") from err
-    size = float(np.ptp(pts, axis=0).max())
+    hull, size, group = _hull_faces(pts)
     eq = hull.equations
-    # Merge coplanar hull triangles: same outward normal and offset.
-    key = np.round(np.c_[eq[:, :3], eq[:, 3] / size] * 1e6).astype(np.int64)
-    _, group = np.unique(key, axis=0, return_inverse=True)
     prefer = np.asarray(prefer_normal, float) / np.linalg.norm(prefer_normal)
     best: tuple[float, float, np.ndarray] | None = None
     for g in np.unique(group):
@@ -292,15 +299,9 @@ def stable_rests(mesh: Mesh, com: np.ndarray, min_tip_deg: float = 0.0,
     """
     pts = np.asarray(mesh.vertices, dtype=np.float64)
     com = np.asarray(com, dtype=np.float64)
-    try:
-        hull = ConvexHull(pts)
-    except QhullError as err:
-        raise MeshError("cannot take the convex hull of the mesh; is it flat or degenerate?") from err
-    size = float(np.ptp(pts, axis=0).max())
+    hull, size, group = _hull_faces(pts)
     tol = 1e-6 * size
     eq, simp, nbr = hull.equations, hull.simplices, hull.neighbors
-    key = np.round(np.c_[eq[:, :3], eq[:, 3] / size] * 1e6).astype(np.int64)
-    _, group = np.unique(key, axis=0, return_inverse=True)
     group = group.ravel()
     n_groups = int(group.max()) + 1
     omega = np.bincount(group, weights=_solid_angles(pts, simp, com), minlength=n_groups) / (4 * np.pi)
