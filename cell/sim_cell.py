@@ -113,9 +113,15 @@ def scene_plan(parts: str | None, seed: int | None, paper_scenes: bool = False) 
     return [(PAPER_SCENES[seed % len(PAPER_SCENES)], seed)]
 
 
-def reproduce_commands(classes: Sequence[str], seed: int, config_path: str | None = None) -> tuple[str, str]:
-    """The `caliper-cell sim` and `caliper-cell scene` command lines that rebuild this scene."""
+def reproduce_commands(classes: Sequence[str], seed: int, config_path: str | None = None, drop: str = "stable",
+                       touching: bool = False) -> tuple[str, str]:
+    """The `caliper-cell sim` and `caliper-cell scene` command lines that rebuild this scene
+    (build_sim_scene(classes, seed, config, drop=drop, touching=touching))."""
     tail = f" --parts {shlex.quote(','.join(classes))} --seed {seed}"
+    if drop != "stable":
+        tail += f" --drop {shlex.quote(drop)}"
+    if touching:
+        tail += " --touching"
     if config_path:
         tail += f" --config {shlex.quote(str(config_path))}"
     return f"caliper-cell sim{tail}", f"caliper-cell scene{tail}"

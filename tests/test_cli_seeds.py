@@ -22,7 +22,7 @@ def sim_scenes(argv):
     """The (classes, seed) pairs `caliper-cell sim ARGV` runs, and the lines it prints before each."""
     args = PARSER.parse_args(["sim", *argv])
     plan = scene_plan(args.parts, args.seed, args.paper_scenes)
-    return plan, [scene_header(k, len(plan), classes, seed, args.config) for k, (classes, seed) in enumerate(plan)]
+    return plan, [scene_header(k, len(plan), classes, seed, args) for k, (classes, seed) in enumerate(plan)]
 
 
 def printed_commands(header):
@@ -59,6 +59,23 @@ def test_the_printed_seed_rebuilds_the_scene_through_sim_and_scene(tmp_path):
     np.testing.assert_allclose(np.array([p["T_world_part"] for p in truth["parts"]]), poses, atol=1e-12)
 
 
+def test_random_drops_and_touching_parts_travel_into_the_printed_commands(tmp_path):
+    classes = ("nut_a", "screw_h", "gear_a")
+    (plan, [header]) = sim_scenes(["--parts", ",".join(classes), "--seed", "9", "--drop", "random", "--touching"])
+    commands = printed_commands(header)
+    assert commands["sim"][-3:] == ["--drop", "random", "--touching"]
+    scene = build_sim_scene(classes, 9, CellConfig(), resolution=(320, 180), drop="random", touching=True)
+    poses = np.stack([t.T_world_part for t in scene.truths])
+    scene.world.close()
+    out = tmp_path / "scene"
+    args = PARSER.parse_args([*commands["scene"], "--out", str(out), "--resolution", "320x180", "--no-noise"])
+    assert scene_command.run(args) == 0
+    truth = json.loads((out / "truth.json").read_text())
+    np.testing.assert_allclose(np.array([p["T_world_part"] for p in truth["parts"]]), poses, atol=1e-12)
+    # and not the stable drop of the same seed
+    assert not np.allclose(settled_poses(classes, 9), poses, atol=1e-4)
+
+
 def test_scene_alone_builds_what_sim_alone_builds():
     for seed in (None, 0, 4, 202):
         argv = [] if seed is None else ["--seed", str(seed)]
@@ -84,6 +101,7 @@ def test_no_seed_is_paper_scene_one_and_parts_default_to_seed_zero():
 
 def test_a_config_travels_into_the_printed_commands():
     _, [header] = sim_scenes(["--parts", "nut_a", "--seed", "3", "--config", "my cell.toml"])
+    assert "--drop" not in header and "--touching" not in header         # the defaults are not spelt out
     assert printed_commands(header)["scene"] == ["scene", "--parts", "nut_a", "--seed", "3", "--config", "my cell.toml"]
 
 

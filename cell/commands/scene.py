@@ -89,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
                   "instance_ids": f"instance_ids/{name} (uint16, 0 = no part, k + 1 = part k)"},
     }
     (out / "truth.json").write_text(json.dumps(truth, indent=2))
-    sim_cmd, scene_cmd = reproduce_commands(classes, seed, args.config)
+    sim_cmd, scene_cmd = reproduce_commands(classes, seed, args.config, args.drop, args.touching)
     print(f"scene seed {seed}: {len(scene.truths)} parts ({', '.join(classes)}) -> {out}/\n"
           f"  rebuild it: {scene_cmd}\n  run the cell on it: {sim_cmd}")
     write_report(args.report, {"seed": seed, "parts": list(classes), "out_dir": str(out), "reproduce": scene_cmd})

@@ -104,7 +104,7 @@ def run(args: argparse.Namespace) -> int:
                 print(f"caliper-cell sim: {err}", file=sys.stderr)
                 return 2
         for k, (classes, seed) in enumerate(scenes):
-            print(scene_header(k, len(scenes), classes, seed, args.config))
+            print(scene_header(k, len(scenes), classes, seed, args))
             try:
                 scene = build_sim_scene(classes, seed, config, drop=args.drop, touching=args.touching)
             except SceneError as err:
@@ -119,8 +119,8 @@ def run(args: argparse.Namespace) -> int:
             runner = CellRunner(devices, config, RunRecorder(run_dir, scene=k))
             if video is not None:
                 video.attach(scene.world, runner, arm)
-            summaries.append(dict(runner.run(), seed=seed, classes=list(classes),
-                                  reproduce=reproduce_commands(classes, seed, args.config)[0]))
+            rebuild = reproduce_commands(classes, seed, args.config, args.drop, args.touching)[0]
+            summaries.append(dict(runner.run(), seed=seed, classes=list(classes), reproduce=rebuild))
             cycles.extend(runner.rec.cycles)
             if summaries[-1]["final_state"] == "STOPPED":
                 break
@@ -138,11 +138,12 @@ def run(args: argparse.Namespace) -> int:
     return 0 if summary["final_state"] == "DONE" else 1
 
 
-def scene_header(k: int, n: int, classes, seed: int, config_path=None) -> str:
-    """The lines printed before scene k of n: its seed and classes, and the commands that rebuild it."""
+def scene_header(k: int, n: int, classes, seed: int, args: argparse.Namespace) -> str:
+    """The lines printed before scene k of n: its seed and classes, and the commands that rebuild
+    it (with the --config, --drop and --touching of `args`, the parsed `sim` options)."""
     from cell.sim_cell import reproduce_commands
 
-    sim_cmd, scene_cmd = reproduce_commands(classes, seed, config_path)
+    sim_cmd, scene_cmd = reproduce_commands(classes, seed, args.config, args.drop, args.touching)
     return (f"scene {k + 1}/{n} (seed {seed}): {', '.join(classes)}\n"
             f"  rebuild it: {sim_cmd}\n"
             f"          or: {scene_cmd}")
@@ -188,7 +189,7 @@ def _mm(value: float | None) -> str:
 def print_summary(summary: dict) -> None:
     print(f"identified {summary['identified']}/{summary['parts_total']}, wrong {summary['wrong']}, "
           f"not sure {summary['not_sure']} (second looks {summary['second_looks']}, "
-          f"{summary['second_look_resolved']} made sure); pointing error median {_mm(summary['pointing_error_mm_median'])} mm, "
-          f"max {_mm(summary['pointing_error_mm_max'])} mm; limit violations {summary['limit_violations']}; "
+          f"{summary['second_look_resolved']} made sure); "
+          f"pointing error median {_mm(summary['pointing_error_mm_median'])} mm, max {_mm(summary['pointing_error_mm_max'])} mm; limit violations {summary['limit_violations']}; "
           f"faults {len(summary['faults'])}")
     print(f"run directory: {summary['run_dir']}")
