@@ -227,7 +227,7 @@ def most_stable_rest(mesh: Mesh, com: np.ndarray, prefer_normal: Sequence[float]
     return RestPose(rotation_between(n, [0.0, 0.0, -1.0]), height, n)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class StableRest:
     """One stable way a rigid solid rests on a horizontal plane, up to yaw and the solid's symmetries.
 
@@ -235,9 +235,12 @@ class StableRest:
     z = -`height` below the centre of mass (m); its representative support face is the member of
     `normals_mesh` closest to the preferred normal. `normals_mesh` (k, 3) holds the outward
     normals (mesh frame) of every convex-hull face of the class (symmetric copies: resting on any
-    of them is this rest turned about the vertical). `tip_deg` is the stability margin: the
-    smallest tilt of the table (or the smallest rotation about a support edge) that tips the
-    solid into a different rest, ignoring sliding (90 when no edge leads elsewhere).
+    of them is this rest turned about the vertical). `tip_deg` is the stability margin: the energy
+    barrier to the nearest other rest (the lowest balance on a hull edge between them, at com
+    height h_s) as the angle arccos(height / h_s) by which the part would have to be tipped about
+    a support edge to lift its com that far; where that saddle is on a support edge it is the
+    plain tipping angle atan(com offset from the edge / height), i.e. the table tilt that tips it.
+    90 when every way out lands in this same rest (a cube).
     `probability` is the quasi-static probability of ending here when released at a uniformly
     random orientation just above the plane: the solid angle of the hull faces (seen from the com)
     whose roll-down ends in this rest, over 4 pi, with the mass of rests below the margin handed

@@ -492,7 +492,7 @@ def screw_tilt(spec: PartSpec) -> float:
 STABLE_MIN_TIP_DEG = 45.0
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class StablePose:
     """One distinct stable way a part lies on a horizontal table (up to yaw and its symmetries).
 

@@ -26,10 +26,10 @@ from typing import Sequence
 
 import mujoco
 import numpy as np
+from scipy.spatial import ConvexHull
 from tqdm import tqdm
 
 from motion.transforms import make_T, rot_z
-from scipy.spatial import ConvexHull
 from sim.layout import HOME_Q, PARTS_AREA_CENTRE_XY, PARTS_AREA_SIZE_XY
 from sim.world import WRIST_CAMERA, PartPlacement, SceneError, SimWorld, WorldSpec, build_world
 from sim.workcell import Lighting, random_workcell_lighting, workcell_lighting
@@ -59,13 +59,14 @@ TOUCH_PROBABILITY = 0.5                   # touching=True: chance that a part is
 TOUCH_GAP_M = (0.0, 0.001)                # its footprint gap to that neighbour
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class RandomRest:
     """How one random drop of a part ended (table frame: origin on the table top under the com).
 
     `R_world_part` (3,3) the settled orientation, `height` (m) its centre of mass above the table,
     `stable_pose` its index in sim.parts.stable_poses, `drops` the releases it took (1 = first
-    drop lay at rest) and `redrop_reasons` why each earlier one was dropped again.
+    drop lay at rest), `redrop_reasons` why each earlier one was dropped again and `settle_s` the
+    simulated seconds the last one took to come to rest.
     """
 
     cls: str
@@ -124,20 +125,21 @@ def _footprint(cls: str, R_world_part: np.ndarray | None) -> np.ndarray:
     return xy[ConvexHull(xy).vertices]
 
 
-def _polygons_gap(P: np.ndarray, Q: np.ndarray) -> float:
-    """Distance (m) between two convex polygons (k, 2), 0 when they overlap."""
+def _separated(P: np.ndarray, Q: np.ndarray) -> bool:
+    """True when an edge normal of convex polygon P or Q (k, 2) separates them."""
     for poly in (P, Q):
         edge = np.roll(poly, -1, axis=0) - poly
-        normals = np.c_[edge[:, 1], -edge[:, 0]]
-        for n in normals:
+        for n in np.c_[edge[:, 1], -edge[:, 0]]:
             pa, qa = P @ n, Q @ n
             if pa.max() < qa.min() or qa.max() < pa.min():
-                break
-        else:
-            continue
-        break
-    else:
-        return 0.0                                   # no separating axis: they overlap
+                return True
+    return False
+
+
+def _polygons_gap(P: np.ndarray, Q: np.ndarray) -> float:
+    """Distance (m) between two convex polygons (k, 2), 0 when they overlap."""
+    if not _separated(P, Q):
+        return 0.0
 
     def point_to_edges(pts: np.ndarray, poly: np.ndarray) -> float:
         a, b = poly, np.roll(poly, -1, axis=0)
@@ -265,6 +267,12 @@ def _random_orientation(rng: np.random.Generator) -> np.ndarray:
                      [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
 
 
+def _drop_world(cls: str) -> SimWorld:
+    """An empty table (no arm) holding one part of class `cls`, for random_rest; SceneError for an
+    unknown class."""
+    return build_world(WorldSpec(with_arm=False, parts=(PartPlacement(cls, make_T(p=(*PARTS_AREA_CENTRE_XY, 0.1))),)))
+
+
 def random_rest(cls: str, rng: np.random.Generator, max_drops: int = MAX_DROPS_PER_PART,
                 world: SimWorld | None = None) -> RandomRest:
     """Drop one part of class `cls` at a uniformly random orientation (lowest point
@@ -283,7 +291,7 @@ def random_rest(cls: str, rng: np.random.Generator, max_drops: int = MAX_DROPS_P
     drop_xy = np.asarray(PARTS_AREA_CENTRE_XY, dtype=float)
     own = world is None
     if own:
-        world = build_world(WorldSpec(with_arm=False, parts=(PartPlacement(cls, make_T(p=(*drop_xy, 0.1))),)))
+        world = _drop_world(cls)
     reasons: list[str] = []
     hold = int(round(REST_HOLD_S / (25 * world.model.opt.timestep)))
     try:
@@ -367,19 +375,11 @@ def generate_scene(classes: Sequence[str], rng: np.random.Generator, seed: int |
         raise SceneError(f"drop must be one of {', '.join(DROP_MODES)}, got {drop!r}")
     rests: list[RandomRest] = []
     if drop == "random":
-        from sim.parts import get_part
-
-        for cls in classes:      # unknown names fail here, before any physics
-            try:
-                get_part(cls)
-            except KeyError as err:
-                raise SceneError(str(err.args[0]) if err.args else str(err)) from err
         worlds: dict[str, SimWorld] = {}
         try:
             for cls in classes:
                 if cls not in worlds:
-                    worlds[cls] = build_world(WorldSpec(with_arm=False, parts=(
-                        PartPlacement(cls, make_T(p=(*PARTS_AREA_CENTRE_XY, 0.1))),)))
+                    worlds[cls] = _drop_world(cls)
                 rests.append(random_rest(cls, rng, world=worlds[cls]))
         finally:
             for w in worlds.values():
