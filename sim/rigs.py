@@ -46,6 +46,13 @@ def board_on_table(image: np.ndarray, width_m: float, height_m: float,
                           thickness_m=thickness_m)
 
 
+def pose_frame_ranges(n_poses: int, n_frames: int) -> list[tuple[int, int]]:
+    """[first, last + 1) frame of each stable pose when n_frames are split evenly over n_poses in
+    order: frame k shows pose k * n_poses // n_frames."""
+    starts = [-(-p * n_frames // n_poses) for p in range(n_poses + 1)]    # ceil(p n / P)
+    return list(zip(starts[:-1], starts[1:]))
+
+
 @dataclass
 class Turntable:
     """A turntable world holding one part, with its static camera. `T_platform_parts[p]` is the

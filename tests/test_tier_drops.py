@@ -15,7 +15,7 @@ from sim.tiers.generate import generate_tiers
 def _cfg(**kw) -> TierConfig:
     return TierConfig.quick_config(seed=5).with_(
         training=("gear_a", "nut_e", "screw_a"), probes=("screw_h",), resolution=(320, 180),
-        tv1_resolution=(320, 180), tv1_frames=6, render_elevations_deg=(40.0,), render_azimuths=2,
+        tv1_resolution=(320, 180), tv1_frames=7, render_elevations_deg=(40.0,), render_azimuths=2,
         render_size_px=48, test_composition=((3, 3),), test_per_probe=1, **kw)
 
 
@@ -74,12 +74,12 @@ def test_onboarding_tiers_show_every_stable_pose_and_stay_readable(tmp_path):
         video = TurntableVideo(tmp_path, cls)
         assert len(video) == cfg.tv1_frames
         meta = json.loads((video.dir / "video.json").read_text())
-        bounds = [k * cfg.tv1_frames // len(poses) for k in range(len(poses) + 1)]
-        assert meta["stable_poses"] == [{"index": p.index, "label": p.label, "frames": bounds[p.index:p.index + 2]}
-                                        for p in poses]
         coco = json.loads((video.dir / "annotations.json").read_text())
-        assert [im["stable_pose"] for im in coco["images"]] == \
-            [next(i for i in range(len(poses)) if bounds[i] <= k < bounds[i + 1]) for k in range(cfg.tv1_frames)]
+        shown = [im["stable_pose"] for im in coco["images"]]
+        assert shown == [k * len(poses) // cfg.tv1_frames for k in range(cfg.tv1_frames)]   # split evenly, in order
+        assert meta["stable_poses"] == [{"index": p.index, "label": p.label,
+                                         "frames": [shown.index(p.index), len(shown) - shown[::-1].index(p.index)]}
+                                        for p in poses]
         assert len(video.gt_masks()) == cfg.tv1_frames               # the part is seen in every frame
         rgbs, masks = read_view_folder(tmp_path / "RENDER360" / cls)
         assert len(rgbs) == len(poses) * len(cfg.render_elevations_deg) * cfg.render_azimuths

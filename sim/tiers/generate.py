@@ -169,10 +169,11 @@ def _tv1(root: Path, cfg: TierConfig, cat_id: dict, progress: bool) -> dict:
 def _video_poses(cls: str, n_frames: int) -> list[dict]:
     """video.json's stable_poses: per pose its index, label and frame range [first, last + 1)."""
     from sim.parts import get_part, stable_poses
+    from sim.rigs import pose_frame_ranges
 
     poses = stable_poses(get_part(cls))
-    bounds = [k * n_frames // len(poses) for k in range(len(poses) + 1)]   # as sim.rigs.Turntable splits them
-    return [{"index": p.index, "label": p.label, "frames": [bounds[p.index], bounds[p.index + 1]]} for p in poses]
+    ranges = pose_frame_ranges(len(poses), n_frames)
+    return [{"index": p.index, "label": p.label, "frames": list(ranges[p.index])} for p in poses]
 
 
 def _render360(root: Path, cfg: TierConfig, progress: bool) -> dict:
