@@ -187,6 +187,36 @@ def test_second_look_distance_outside_the_depth_range_is_refused_with_the_line()
         parse_config('[cycle]\nsecond_look = "yes"\n')
 
 
+def _recognition(appearance, measurement):
+    from perception.recognizer import Recognition
+
+    names = list(appearance)
+    top = max(names, key=appearance.get)
+    return Recognition(box=np.zeros(4), mask=np.zeros((4, 4), bool), detected_coarse="screw", detection_score=1.0,
+                       fine_class=top, coarse_label="screw", scores=dict(appearance), appearance=dict(appearance),
+                       margin=0.0, fused=False, measurement=measurement)
+
+
+def test_fuse_views_averages_whole_views_and_leaves_a_cut_one_out(recognizer):
+    from cell.second_look import fuse_views
+    from perception.geometry import Measurement
+
+    no_size = Measurement(None, None, False, "no depth")
+    others = {n: 0.1 for n in recognizer.class_names}
+    home = _recognition({**others, "screw_g": 0.95, "screw_f": 0.60}, no_size)
+    second = _recognition({**others, "screw_g": 0.70, "screw_f": 0.80}, no_size)
+    both = fuse_views(home, second, recognizer, home_whole=True)
+    assert both.appearance["screw_g"] == pytest.approx(0.825) and both.fine_class == "screw_g"
+    alone = fuse_views(home, second, recognizer, home_whole=False)          # home cut by the border
+    assert alone.appearance["screw_g"] == pytest.approx(0.70) and alone.fine_class == "screw_f"
+    # size: the second view's when reliable, else a whole home view's (without its camera's axes)
+    sized = Measurement(0.052, 0.015, True, "", 500, np.zeros(3), np.eye(3)[:2])
+    assert fuse_views(home, _recognition(second.appearance, sized), recognizer, True).extents_m == (0.052, 0.015)
+    from_home = fuse_views(_recognition(home.appearance, sized), second, recognizer, home_whole=True)
+    assert from_home.extents_m == (0.052, 0.015) and from_home.measurement.axes_cam is None
+    assert fuse_views(_recognition(home.appearance, sized), second, recognizer, home_whole=False).extents_m is None
+
+
 def test_touches_border():
     m = np.zeros((10, 20), bool)
     m[4:6, 5:9] = True
