@@ -29,6 +29,9 @@ from perception.size_profile import SizeProfile
 
 THETA_DEFAULT = 0.12
 LAMBDA_DEFAULT = 0.0173
+# The decisive-size threshold the inventories we build carry (sigma of the class profile),
+# chosen on the tune seeds of bench/seeds.py (see bench/reports/README.md), not on a report seed.
+RULE_OUT_Z_DEFAULT = 4.0
 
 
 @dataclass(frozen=True)

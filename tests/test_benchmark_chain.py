@@ -13,6 +13,7 @@ from perception.benchmark.dataset import BenchmarkDataset
 from perception.benchmark.evaluate import EvalConfig, Evaluation
 from perception.benchmark.pipeline import Pipeline, PipelineConfig
 from perception.benchmark.report import Tables, build_report
+from perception.fusion import RULE_OUT_Z_DEFAULT
 from sim.tiers.generate import generate_tiers
 
 SUMMARY_KEYS = ("loc_recall", "overall_k10", "training16_k10", "unseen2_k10", "unseen2_nofusion_k10",
@@ -74,7 +75,15 @@ def test_eval_report_is_computed_from_the_data(tiers, tiny_tier_config, tmp_path
     assert accs == sorted(accs) and s["endtoend_min_class_k10"] == accs[0]
     assert s["endtoend_min_class_name_k10"] == e2e["per_class"][0]["class"]
     assert s["endtoend_unseen2_k10"] == e2e["unseen2"]["accuracy"] and e2e["unseen2"]["classes"] == ["screw_h", "screw_i"]
-    assert "## End-to-end recognition (K=3)" in md and f"| {e2e['per_class'][0]['class']} |" in md
+    assert "## End-to-end recognition (decisive size, as the inventory ships) (K=3)" in md
+    assert f"| {e2e['per_class'][0]['class']} |" in md
+    # the paper's formula is scored beside it, on the same images, from its own inventory
+    paper = js["tables"]["endtoend_paper"]
+    assert "## End-to-end recognition (the paper's fusion formula alone) (K=3)" in md
+    assert s["endtoend_paper_overall_k10"] == paper["overall"] and paper["n_instances"] == e2e["n_instances"]
+    inv = json.loads((tmp_path / "work" / "endtoend" / "inventory_k3" / "manifest.json").read_text())
+    inv_paper = json.loads((tmp_path / "work" / "endtoend" / "inventory_k3_paper" / "manifest.json").read_text())
+    assert inv["fusion"]["rule_out_z"] == RULE_OUT_Z_DEFAULT and inv_paper["fusion"]["rule_out_z"] is None
     assert all(v["violations"] == 0 for v in js["tables"]["interference"].values())
     json.dumps(js)  # plain JSON
     # the numbers come from the predictions: flipping one prediction moves the overall accuracy

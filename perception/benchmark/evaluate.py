@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import shutil
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +26,7 @@ from perception.benchmark.endtoend import score_endtoend
 from perception.benchmark.layout import write_json
 from perception.benchmark.metrics import confusion, interference, mcnemar, separability_matrix
 from perception.benchmark.pipeline import Pipeline
-from perception.fusion import FusionParams, calibrate, fuse
+from perception.fusion import RULE_OUT_Z_DEFAULT, FusionParams, calibrate, fuse
 from perception.head import OnnxHead, l2_normalise
 from perception.inventory import Inventory
 from perception.recognizer import Recognizer
@@ -227,7 +227,8 @@ class Evaluation:
         res["timing_s"] = {"heads_and_calibration": t_eval - t0, "evaluation": time.perf_counter() - t_eval}
         if cfg.endtoend:
             t_e2e = time.perf_counter()
-            res["endtoend"] = self.endtoend(heads[kmax], kmax, fusion)
+            res["endtoend"] = self.endtoend(heads[kmax], kmax, replace(fusion, rule_out_z=RULE_OUT_Z_DEFAULT))
+            res["endtoend_paper"] = self.endtoend(heads[kmax], kmax, fusion, "_paper")
             res["timing_s"]["endtoend"] = time.perf_counter() - t_e2e
         res["onboarding"] = {c: {"mask_iou": ob.mask_iou, "profile": ob.profile.to_dict()}
                              for c, ob in self.onboarding.items()}
@@ -253,16 +254,16 @@ class Evaluation:
             inv.add_class(cls, self.pipe.ds.coarse(cls), SupportBank(bank[rows], sources[rows]), prof)
         return inv
 
-    def endtoend(self, head: OnnxHead, k: int, fusion: FusionParams) -> dict:
-        """End-to-end scores (endtoend.EndToEndResult.summary) of the budget-k inventory on the
-        Test tier, through `Recognizer.load` as the cell loads it; the per-instance records go to
-        `<work>/endtoend/records_k<k>.json`."""
+    def endtoend(self, head: OnnxHead, k: int, fusion: FusionParams, tag: str = "") -> dict:
+        """End-to-end scores (endtoend.EndToEndResult.summary) of the budget-k inventory with
+        `fusion` on the Test tier, through `Recognizer.load` as the cell loads it; the
+        per-instance records go to `<work>/endtoend/records_k<k><tag>.json`."""
         out = self.pipe.work / "endtoend"
-        inv = self.inventory(head, k, fusion, out / f"inventory_k{k}")
+        inv = self.inventory(head, k, fusion, out / f"inventory_k{k}{tag}")
         rec = Recognizer.load(inv.root, backbone=self.pipe.backbone())
         result = score_endtoend(rec, self.pipe.ds.tier("Test"), self.pipe.cfg.iou_thr, progress=self.pipe.progress,
                                 desc=f"end-to-end Test (K={k})")
-        write_json(out / f"records_k{k}.json", result.to_dict())
+        write_json(out / f"records_k{k}{tag}.json", result.to_dict())
         return result.summary()
 
     def separability(self, head) -> dict:

@@ -112,7 +112,9 @@ def build_report(res: dict, t: Tables, extra: dict, command: str, seed: int, qui
            f"({det['n_matched']}/{det['n_gt']}); detections {det['n_det']}; false detections per empty BV2 frame: "
            f"{extra['bv2']['per_frame']:.2f}.", ""]
     if "endtoend" in res:
-        md += endtoend_markdown(res["endtoend"])
+        md += endtoend_markdown(res["endtoend"], "End-to-end recognition (decisive size, as the inventory ships)")
+    if "endtoend_paper" in res:
+        md += endtoend_markdown(res["endtoend_paper"], "End-to-end recognition (the paper's fusion formula alone)")
     head = "| Method | " + " | ".join(f"K={k}" for k in ks) + " |"
     sep = "|---" * (len(ks) + 1) + "|"
     md += ["## Table 1: 16-class closed set (accuracy %, matched detections)", "", head, sep]
@@ -210,6 +212,11 @@ def build_report(res: dict, t: Tables, extra: dict, command: str, seed: int, qui
     }
     if "endtoend" in res:
         summary.update(endtoend_summary(res["endtoend"]))
+    if "endtoend_paper" in res:
+        paper = endtoend_summary(res["endtoend_paper"])
+        summary.update({k.replace("endtoend_", "endtoend_paper_"): paper[k] for k in
+                        ("endtoend_overall_k10", "endtoend_min_class_k10", "endtoend_min_class_name_k10",
+                         "endtoend_unseen2_k10")})
     md += ["", "## Summary", "", "| key | value |", "|---|---|"]
     md += [f"| {k} | {v:.4f} |" if isinstance(v, float) else f"| {k} | {v} |" for k, v in summary.items()]
     md += ["", f"Scale degeneracy check: Unseen2 without fusion at K={kmax} is {_pct(u2_nf)}% "
@@ -226,8 +233,9 @@ def build_report(res: dict, t: Tables, extra: dict, command: str, seed: int, qui
         "fusion": res["fusion"], "onboarding": res["onboarding"], "probe_profiles": res["probe_profiles"],
         "localisation": {"recall": loc, **{k: det[k] for k in ("n_gt", "n_det", "n_matched")}, "bv2": extra["bv2"]},
     }
-    if "endtoend" in res:
-        tables["endtoend"] = res["endtoend"]
+    for key in ("endtoend", "endtoend_paper"):
+        if key in res:
+            tables[key] = res[key]
     return "\n".join(md) + "\n", {"summary": summary, "tables": tables, "timing_s": extra.get("timing_s", {}),
                                   "backbone_selection": extra.get("backbone_selection")}
 

@@ -101,14 +101,15 @@ def build_inventory(tiers: Path, work: Path, inventory_dir: Path, k: int = 10, s
                     real_per_class: int = 20, progress: bool = True):
     """Inventory of every class in the tiers: training classes onboarded from TV1 (rendered +
     real support, TV1 size profile), probes enrolled from SI10 (perception.enroll_class), head
-    trained at budget k, fusion calibrated on RLI12. Banks are subsampled to keep it small."""
+    trained at budget k, fusion (theta, lambda) calibrated on RLI12 with the decisive-size rule
+    at RULE_OUT_Z_DEFAULT. Banks are subsampled to keep it small."""
     from dataclasses import replace
 
     from perception.backbones import make_backbone
     from perception.bank import SupportBank
     from perception.embed import Embedder
     from perception.enroll import enroll_class
-    from perception.fusion import FusionParams
+    from perception.fusion import RULE_OUT_Z_DEFAULT, FusionParams
     from perception.inventory import Inventory
 
     ds = BenchmarkDataset(tiers)
@@ -118,7 +119,8 @@ def build_inventory(tiers: Path, work: Path, inventory_dir: Path, k: int = 10, s
     ev = Evaluation(pipe, replace(ecfg, ks=(k,)))
     cal = ev.calibrate_fusion(head, k)
     inv = Inventory.create(inventory_dir, make_backbone(backbone).identity, head_file=head.path,
-                           fusion=FusionParams(cal["theta"], cal["lambda"]), support_k=k, support_seed=seed,
+                           fusion=FusionParams(cal["theta"], cal["lambda"], RULE_OUT_Z_DEFAULT), support_k=k,
+                           support_seed=seed,
                            provenance={"built_by": "caliper-cell onboard --sim", "tiers_seed": ds.manifest.get("seed"),
                                        "tiers_fingerprint": ds.fingerprint, "fusion_calibration": cal})
     fr, cr = pipe.features("render")
