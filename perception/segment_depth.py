@@ -3,7 +3,8 @@
 1. back-project valid depth (`cam`, metres), fit the table plane by RANSAC (seeded), refine by
    least squares on its inliers; 2. height of every pixel above the plane (towards the camera);
 3. pixels higher than `min_height_m` -> opening -> 8-connected components; 4. gates on pixel
-count and metric area; 5. each mask grown by colour into the rim that depth misses (a thin
+count and metric area, after a component holding several touching parts is split at its necks
+(perception/split_touching.py, unless `split` is None); 5. each mask grown by colour into the rim that depth misses (a thin
 flange, dark parts without depth: perception/mask_grow.py), unless `colour_grow` is None;
 6. a coarse label from the mask's shape (or a user hook).
 
@@ -23,6 +24,7 @@ import numpy as np
 from perception.frames import COARSE_LABELS, Detection, RGBDFrame
 from perception.geometry import pixel_rays
 from perception.mask_grow import ColourGrowParams, grow_mask
+from perception.split_touching import SplitParams, split_component
 from perception.segmenters import register_segmenter
 
 
@@ -44,6 +46,7 @@ class DepthSegmenterParams:
     gear_solidity: float = 0.88
     seed: int = 0
     colour_grow: ColourGrowParams | None = ColourGrowParams()
+    split: SplitParams | None = SplitParams()
 
 
 def fit_plane_ransac(points_cam: np.ndarray, tol_m: float, iters: int,
@@ -154,27 +157,28 @@ class DepthSegmenter:
         n_lab, labels, stats, _ = cv2.connectedComponentsWithStats(fg, connectivity=8)
         K = frame.intrinsics
         f2 = K.fx * K.fy
-        dets: list[Detection] = []
-        taken = labels > 0
+        pieces: list[np.ndarray] = []
         for i in range(1, n_lab):
-            x0, y0, w, hh, area = stats[i]
-            if area < p.min_pixels:
+            if stats[i, cv2.CC_STAT_AREA] < p.min_pixels:
                 continue
-            sl = (slice(y0, y0 + hh), slice(x0, x0 + w))
-            comp = labels[sl] == i
-            z = frame.depth[sl][comp]
+            comp = labels == i
+            pieces += split_component(frame.rgb, frame.depth, comp, K, p.split) if p.split is not None else [comp]
+        dets: list[Detection] = []
+        taken = np.zeros(fg.shape, bool)
+        for piece in pieces:
+            taken |= piece
+        for mask in pieces:
+            z = frame.depth[mask]
             area_m2 = float(np.sum(z.astype(np.float64) ** 2) / f2)
-            if not (p.min_area_m2 <= area_m2 <= p.max_area_m2):
+            if mask.sum() < p.min_pixels or not (p.min_area_m2 <= area_m2 <= p.max_area_m2):
                 continue
-            mask = np.zeros(frame.depth.shape, dtype=bool)
-            mask[sl] = comp
             if p.colour_grow is not None:
                 mask = grow_mask(frame.rgb, frame.depth, mask, taken & ~mask, K, p.colour_grow)
                 taken |= mask
-                ys, xs = np.nonzero(mask)
-                x0, y0, w, hh = xs.min(), ys.min(), xs.max() - xs.min() + 1, ys.max() - ys.min() + 1
-                sl = (slice(y0, y0 + hh), slice(x0, x0 + w))
-                comp = mask[sl]
+            ys, xs = np.nonzero(mask)
+            x0, y0, w, hh = xs.min(), ys.min(), xs.max() - xs.min() + 1, ys.max() - ys.min() + 1
+            sl = (slice(y0, y0 + hh), slice(x0, x0 + w))
+            comp = mask[sl]
             if self.coarse_classifier is not None:
                 label = self.coarse_classifier(frame.rgb[sl], comp)
                 if label not in COARSE_LABELS:
@@ -197,4 +201,6 @@ def _make_depth(**kwargs) -> DepthSegmenter:
     if "colour_grow" in kwargs and not isinstance(kwargs["colour_grow"], ColourGrowParams):
         grow = kwargs["colour_grow"]
         kwargs["colour_grow"] = ColourGrowParams(**grow) if grow else None
+    if "split" in kwargs and not isinstance(kwargs["split"], SplitParams):
+        kwargs["split"] = SplitParams(**kwargs["split"]) if kwargs["split"] else None
     return DepthSegmenter(DepthSegmenterParams(**kwargs), coarse)

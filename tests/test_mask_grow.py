@@ -1,4 +1,5 @@
-"""Colour growth of depth masks (perception/mask_grow.py) on analytic scenes with known truth:
+"""Colour growth of depth masks (perception/mask_grow.py) and the split of touching parts
+(perception/split_touching.py) on analytic scenes with known truth:
 a flange below the height threshold is recovered, a shadow (same chromaticity, darker) and a
 neighbouring part are not taken, and a dark part's rim without depth is recovered."""
 import cv2
@@ -91,3 +92,29 @@ def test_chromaticity_ignores_brightness_and_bad_surround_leaves_mask():
     np.testing.assert_array_equal(grow_mask(rgb, depth, m, everything_else, K), m)
     with pytest.raises(TypeError):
         ColourGrowParams(nonsense=1)
+
+
+# ---------------------------------------------------------------- touching parts (split_touching.py)
+def _cyl_disc(xy, r, rgb):
+    """A flat disc-like box stand-in: a short square prism turned 45 deg reads as a convex blob."""
+    return SynthPart("box", (2 * r, 2 * r, 0.010), xy=xy, yaw=0.785, rgb=rgb)
+
+
+@pytest.mark.parametrize("colours", [((200, 35, 35), (40, 90, 200)), ((200, 35, 35), (200, 35, 35))])
+def test_two_touching_parts_are_split_one_part_is_not(colours):
+    # two 30 mm squares turned 45 deg touch corner to corner: one depth component, a narrow neck
+    parts = [_cyl_disc((-0.0212, 0.0), 0.015, colours[0]), _cyl_disc((0.0212, 0.0), 0.015, colours[1])]
+    frame, ids = _frame(parts)
+    assert len(DepthSegmenter(DepthSegmenterParams(split=None, colour_grow=None)).segment(frame)) == 1
+    dets = _segment(frame, grow=True)
+    assert len(dets) == 2
+    for i in (1, 2):
+        assert max(_iou(d.mask, ids == i) for d in dets) > 0.9
+
+
+def test_a_lying_screw_head_and_shaft_stay_one_part():
+    head = SynthPart("box", (0.012, 0.024, 0.020), xy=(-0.035, 0.0), rgb=(150, 150, 155))
+    shaft = SynthPart("cylinder", (0.060, 0.008), xy=(0.0, 0.0), rgb=(150, 150, 155))
+    frame, ids = _frame([head, shaft])
+    dets = _segment(frame, grow=True)
+    assert len(dets) == 1 and _iou(dets[0].mask, ids >= 1) > 0.9
