@@ -75,8 +75,9 @@ class CellConfig:
     selection_policy: str = "most_confident"
     requested_class: str = ""
     min_margin: float = 0.02
-    min_posterior: float = 0.5
+    min_posterior: float = 0.8
     max_size_z: float = 3.0
+    max_appearance_gap: float = 0.4
     board: dict = field(default_factory=lambda: {"squares_x": 7, "squares_y": 5, "square_mm": 30.0,
                                                  "marker_mm": 22.0, "dictionary": "DICT_5X5_100", "legacy": False})
     capture_retries: int = 3
@@ -130,8 +131,9 @@ calibration_file = ""          # hand-eye calibration (caliper-cell calibrate); 
 selection_policy = "most_confident"   # most_confident | requested_class | sweep
 requested_class = ""           # with requested_class, e.g. "nut_b"
 min_margin = 0.02              # refuse to point when the fused score margin is below this
-min_posterior = 0.5            # ... or when the top class's softmax posterior is below this
+min_posterior = 0.8            # ... or when the top class's softmax posterior is below this
 max_size_z = 3.0               # ... or when the measured size is this many sigma off the class profile
+max_appearance_gap = 0.4       # ... or when it looks like another class by more than this (size overruled it)
 
 [board]                        # the ChArUco calibration board (caliper-cell calibrate --print-board)
 squares_x = 7
@@ -301,6 +303,7 @@ def parse_config(text: str, path: str = "<string>") -> CellConfig:
         min_margin=r.number("recognition", "min_margin", d.min_margin, 0.0, 1.0),
         min_posterior=r.number("recognition", "min_posterior", d.min_posterior, 0.0, 1.0),
         max_size_z=r.number("recognition", "max_size_z", d.max_size_z, 0.5, 100.0),
+        max_appearance_gap=r.number("recognition", "max_appearance_gap", d.max_appearance_gap, 0.0, 2.0),
         board=board,
         capture_retries=int(r.number("cycle", "capture_retries", d.capture_retries, 1, 20)),
         state_timeout_s=r.number("cycle", "state_timeout_s", d.state_timeout_s, 1.0, 3600.0),

@@ -5,8 +5,11 @@ its class posterior softmax(scores / tau) is at least `min_posterior`, if size e
 part of the decision (fusion fired) its metric measurement is reliable, and a reliable
 measurement lies within `max_size_z` standard deviations of the chosen class's size profile
 on both extents (a part of a class that is not in the inventory usually fails this: it looks
-like an enrolled class but has the wrong size). Anything else is recorded as "not sure" and
-never pointed at.
+like an enrolled class but has the wrong size), and the chosen class's appearance score is
+within `max_appearance_gap` of the best-looking class's (when the decisive-size rule ruled the
+best-looking class out and chose one that looks nothing like the part, size and appearance
+disagree: a biased mask, e.g. a black screw half lost to depth dropout, measures like another
+class). Anything else is recorded as "not sure" and never pointed at: it gets a second look.
 """
 from __future__ import annotations
 
@@ -56,13 +59,21 @@ def size_z(rec: Recognition, profile: SizeProfile | None) -> float | None:
     return profile.z_score(*rec.extents_m)
 
 
+def appearance_gap(rec: Recognition) -> tuple[float, str]:
+    """(best appearance score - the chosen class's, the best-looking class)."""
+    best = max(rec.appearance, key=rec.appearance.get)
+    return float(rec.appearance[best] - rec.appearance[rec.fine_class]), best
+
+
 def judge(recognitions: Sequence[Recognition], min_margin: float, min_posterior: float,
-          profiles: dict[str, SizeProfile | None] | None = None, max_size_z: float = 3.0) -> list[Judgement]:
+          profiles: dict[str, SizeProfile | None] | None = None, max_size_z: float = 3.0,
+          max_appearance_gap: float = 1.0) -> list[Judgement]:
     """Judge every recognition against the floors (see module docstring)."""
     out = []
     for i, rec in enumerate(recognitions):
         margin, post = fused_margin(rec), posterior(rec)
         z = size_z(rec, (profiles or {}).get(rec.fine_class))
+        gap, looks_like = appearance_gap(rec)
         why = ""
         if margin < min_margin:
             why = f"ambiguous: score margin {margin:.3f} < {min_margin:.3f}"
@@ -72,6 +83,9 @@ def judge(recognitions: Sequence[Recognition], min_margin: float, min_posterior:
             why = f"size evidence needed but unreliable: {rec.unreliable_reason}"
         elif z is not None and z > max_size_z:
             why = f"unknown part? its size is {z:.1f} sigma from {rec.fine_class}'s profile"
+        elif gap > max_appearance_gap:
+            why = (f"size and appearance disagree: it measures like {rec.fine_class} but looks like {looks_like} "
+                   f"(appearance {rec.appearance[looks_like]:.2f} vs {rec.appearance[rec.fine_class]:.2f})")
         out.append(Judgement(i, rec, margin, post, sure=not why, why_not=why))
     return out
 

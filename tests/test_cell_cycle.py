@@ -1,6 +1,7 @@
 """The cell's state machine in simulation: a dry run, and every fault ending in a defined state
 with a record and the arm at rest within its limits."""
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -14,6 +15,10 @@ from cell.states import TRANSITIONS, State
 from sim.d455 import TRUE_T_FLANGE_CAM
 
 ENROLLED = ("nut_f", "nut_g", "screw_e", "screw_f", "screw_g", "screw_h")
+# The 4-view, head-less test inventory gives lower posteriors than the shipped one, whose
+# deployment runs set the default floor (0.8); these tests are about the cycle, the floors
+# themselves are tested in test_cell_selection.py.
+TEST_CONFIG = CellConfig(min_posterior=0.5)
 
 
 @pytest.fixture(scope="module")
@@ -21,7 +26,7 @@ def recognizer(tmp_path_factory):
     return enroll_from_simulation(tmp_path_factory.mktemp("inv") / "inventory", ENROLLED, views=4, seed=3)
 
 
-def run_cell(tmp_path, recognizer, classes, seed=7, config=CellConfig(), **device_kwargs):
+def run_cell(tmp_path, recognizer, classes, seed=7, config=TEST_CONFIG, **device_kwargs):
     scene = build_sim_scene(classes, seed, config)
     devices, arm, camera = sim_devices(scene, config, recognizer, TRUE_T_FLANGE_CAM, seed=seed, **device_kwargs)
     runner = CellRunner(devices, config, RunRecorder(new_run_dir(tmp_path, "test")), log=lambda _m: None)
@@ -93,7 +98,7 @@ def test_empty_table_is_done_with_a_record(tmp_path, recognizer):
 
 
 def test_part_outside_the_workspace_is_skipped_not_pointed(tmp_path, recognizer):
-    config = CellConfig(workspace_max_m=np.array([0.0, 0.30, 1.10]))     # nothing at x > 0 m
+    config = replace(TEST_CONFIG, workspace_max_m=np.array([0.0, 0.30, 1.10]))     # nothing at x > 0 m
     runner, arm, _, scene = run_cell(tmp_path, recognizer, ["nut_g", "screw_e", "screw_f"], seed=9, config=config)
     summary = runner.run()
     outside = [t for t in scene.truths if t.T_world_part[0, 3] > 0.02]
