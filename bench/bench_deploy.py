@@ -109,11 +109,11 @@ def print_table(groups: dict[str, dict]) -> None:
               f"{a['not_sure']:8d} {a['missed']:6d} {a['second_looks']:4d}/{a['second_look_resolved']:<4d} "
               f"{mm(a['pointing_error_mm_median_of_scenes']):>9s} {mm(a['pointing_error_mm_max']):>9s} "
               f"{a['limit_violations']:6d} {a['faults']:6d}")
-    for name, a in groups.items():
-        for w in a["wrong_pointings"]:
-            print(f"  WRONG [{name} seed {w['seed']}]: {w['true']} pointed at as {w['pointed_as']}")
-        for e in a["errors"]:
-            print(f"  RUN FAILED [{e['label']} seed {e['seed']}]: {e['error'].strip().splitlines()[-1]}")
+    total = groups["all"]
+    for w in total["wrong_pointings"]:
+        print(f"  WRONG [{w['set']} seed {w['seed']}]: {w['true']} pointed at as {w['pointed_as']}")
+    for e in total["errors"]:
+        print(f"  RUN FAILED [{e['label']} seed {e['seed']}]: {e['error'].strip().splitlines()[-1]}")
 
 
 def main(argv: list[str] | None = None) -> int:
