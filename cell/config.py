@@ -78,6 +78,7 @@ class CellConfig:
     min_posterior: float = 0.8
     max_size_z: float = 3.0
     max_appearance_gap: float = 0.4
+    max_size_joint_z: float = 2.1
     board: dict = field(default_factory=lambda: {"squares_x": 7, "squares_y": 5, "square_mm": 30.0,
                                                  "marker_mm": 22.0, "dictionary": "DICT_5X5_100", "legacy": False})
     capture_retries: int = 3
@@ -134,6 +135,7 @@ min_margin = 0.02              # refuse to point when the fused score margin is 
 min_posterior = 0.8            # ... or when the top class's softmax posterior is below this
 max_size_z = 3.0               # ... or when the measured size is this many sigma off the class profile
 max_appearance_gap = 0.4       # ... or when it looks like another class by more than this (size overruled it)
+max_size_joint_z = 2.1         # ... or when its size is this many sigma off the class over both extents together
 
 [board]                        # the ChArUco calibration board (caliper-cell calibrate --print-board)
 squares_x = 7
@@ -304,6 +306,7 @@ def parse_config(text: str, path: str = "<string>") -> CellConfig:
         min_posterior=r.number("recognition", "min_posterior", d.min_posterior, 0.0, 1.0),
         max_size_z=r.number("recognition", "max_size_z", d.max_size_z, 0.5, 100.0),
         max_appearance_gap=r.number("recognition", "max_appearance_gap", d.max_appearance_gap, 0.0, 2.0),
+        max_size_joint_z=r.number("recognition", "max_size_joint_z", d.max_size_joint_z, 0.5, 100.0),
         board=board,
         capture_retries=int(r.number("cycle", "capture_retries", d.capture_retries, 1, 20)),
         state_timeout_s=r.number("cycle", "state_timeout_s", d.state_timeout_s, 1.0, 3600.0),

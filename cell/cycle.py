@@ -450,7 +450,7 @@ class CellRunner:
         r = self.dev.recognizer
         profiles = dict(zip(r.class_names, r.profiles))
         return out_of_view(judge(recognitions, self.cfg.min_margin, self.cfg.min_posterior, profiles,
-                                 self.cfg.max_size_z, self.cfg.max_appearance_gap))
+                                 self.cfg.max_size_z, self.cfg.max_appearance_gap, self.cfg.max_size_joint_z))
 
     def _point(self, j: Judgement) -> np.ndarray | None:
         """The home-view point (base, m) of judgement j of this cycle's capture, None without depth."""

@@ -5,7 +5,10 @@ its class posterior softmax(scores / tau) is at least `min_posterior`, if size e
 part of the decision (fusion fired) its metric measurement is reliable, and a reliable
 measurement lies within `max_size_z` standard deviations of the chosen class's size profile
 on both extents (a part of a class that is not in the inventory usually fails this: it looks
-like an enrolled class but has the wrong size), and the chosen class's appearance score is
+like an enrolled class but has the wrong size) and within `max_size_joint_z` over both extents
+together (a part a little too short *and* a little too thick for the class it looks like is
+usually its same-coloured neighbour: a screw_c taken for screw_h measured 1.7 sigma short and
+1.6 sigma thick), and the chosen class's appearance score is
 within `max_appearance_gap` of the best-looking class's (when the decisive-size rule ruled the
 best-looking class out and chose one that looks nothing like the part, size and appearance
 disagree: a biased mask, e.g. a black screw half lost to depth dropout, measures like another
@@ -59,6 +62,13 @@ def size_z(rec: Recognition, profile: SizeProfile | None) -> float | None:
     return profile.z_score(*rec.extents_m)
 
 
+def size_joint_z(rec: Recognition, profile: SizeProfile | None) -> float | None:
+    """Mahalanobis distance (sigma, both log-extents) of the measured size from the chosen class's profile."""
+    if profile is None or rec.extents_m is None:
+        return None
+    return profile.mahalanobis(*rec.extents_m)
+
+
 def appearance_gap(rec: Recognition) -> tuple[float, str]:
     """(best appearance score - the chosen class's, the best-looking class)."""
     best = max(rec.appearance, key=rec.appearance.get)
@@ -67,12 +77,13 @@ def appearance_gap(rec: Recognition) -> tuple[float, str]:
 
 def judge(recognitions: Sequence[Recognition], min_margin: float, min_posterior: float,
           profiles: dict[str, SizeProfile | None] | None = None, max_size_z: float = 3.0,
-          max_appearance_gap: float = 1.0) -> list[Judgement]:
+          max_appearance_gap: float = 1.0, max_size_joint_z: float = float("inf")) -> list[Judgement]:
     """Judge every recognition against the floors (see module docstring)."""
     out = []
     for i, rec in enumerate(recognitions):
         margin, post = fused_margin(rec), posterior(rec)
-        z = size_z(rec, (profiles or {}).get(rec.fine_class))
+        profile = (profiles or {}).get(rec.fine_class)
+        z, joint = size_z(rec, profile), size_joint_z(rec, profile)
         gap, looks_like = appearance_gap(rec)
         why = ""
         if margin < min_margin:
@@ -83,6 +94,9 @@ def judge(recognitions: Sequence[Recognition], min_margin: float, min_posterior:
             why = f"size evidence needed but unreliable: {rec.unreliable_reason}"
         elif z is not None and z > max_size_z:
             why = f"unknown part? its size is {z:.1f} sigma from {rec.fine_class}'s profile"
+        elif joint is not None and joint > max_size_joint_z:
+            why = (f"size off {rec.fine_class}'s profile: {joint:.1f} sigma over both extents "
+                   f"(limit {max_size_joint_z:.1f}); a look-alike of another size?")
         elif gap > max_appearance_gap:
             why = (f"size and appearance disagree: it measures like {rec.fine_class} but looks like {looks_like} "
                    f"(appearance {rec.appearance[looks_like]:.2f} vs {rec.appearance[rec.fine_class]:.2f})")

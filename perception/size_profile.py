@@ -68,6 +68,12 @@ class SizeProfile:
         za, zb = self._z(major_m, minor_m)
         return float(max(abs(za), abs(zb)))
 
+    def mahalanobis(self, major_m: float, minor_m: float) -> float:
+        """sqrt(z_a^2 + z_b^2) (sigma): how far the measured extents (metres) lie from this
+        profile over both log-extents together."""
+        za, zb = self._z(major_m, minor_m)
+        return float(np.hypot(za, zb))
+
     def to_dict(self) -> dict:
         return {"mu_a": self.mu_a, "sigma_a": self.sigma_a, "mu_b": self.mu_b,
                 "sigma_b": self.sigma_b, "n": self.n}

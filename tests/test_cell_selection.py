@@ -23,6 +23,7 @@ def _rec(choice, scores, appearance, extents=(0.073, 0.0165), ruled_out=(), fuse
 
 
 def _judge(rec, **kw):
+    kw.setdefault("max_size_joint_z", 2.1)
     return judge([rec], 0.02, 0.8, PROFILES, 3.0, **kw)[0]
 
 
@@ -55,7 +56,15 @@ def test_size_that_overrules_a_confident_appearance_is_not_sure():
     ((0.30, 0.45, 0.2), (0.073, 0.0165), True, "posterior"),
     ((0.2, 0.95, 0.5), None, True, "size evidence needed but unreliable"),
     ((0.2, 0.95, 0.5), (0.110, 0.025), False, "sigma from screw_d's profile"),
+    # 1.7 sigma short and 1.6 sigma thick: each extent passes the 3-sigma check, together they do not
+    ((0.2, 0.95, 0.5), (0.073 * 0.903, 0.0165 * 1.101), True, "over both extents"),
 ])
 def test_each_floor_refuses_with_its_reason(scores, extents, fused, reason):
     j = _judge(_rec("screw_d", scores, scores, extents=extents, fused=fused), max_appearance_gap=0.4)
     assert not j.sure and reason in j.why_not
+
+
+def test_joint_size_check_passes_a_part_off_on_one_extent_only():
+    j = _judge(_rec("screw_d", (0.2, 0.95, 0.5), (0.2, 0.95, 0.5), extents=(0.073 * 0.903, 0.0165)),
+               max_appearance_gap=0.4)
+    assert j.sure                                       # 1.7 sigma on one extent alone
