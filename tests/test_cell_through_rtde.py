@@ -38,7 +38,9 @@ from sim.d455 import TRUE_T_FLANGE_CAM  # noqa: E402
 ENROLLED = ("nut_f", "nut_g", "screw_e", "screw_f", "screw_g", "screw_h")
 CLASSES = ("nut_g", "screw_f")
 SEED = 7
-CONFIG = CellConfig()
+# The 4-view test inventory gives lower posteriors than the shipped one that set the default
+# floor (0.8); this test compares the two arms' cycles, the floors are tested in test_cell_selection.py.
+CONFIG = CellConfig(min_posterior=0.5)
 TEST_TIMEOUT_S = 55.0
 
 
