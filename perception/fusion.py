@@ -30,7 +30,7 @@ from perception.size_profile import SizeProfile
 THETA_DEFAULT = 0.12
 LAMBDA_DEFAULT = 0.0173
 # The decisive-size threshold the inventories we build carry (sigma of the class profile),
-# chosen on the tune seeds of bench/seeds.py (3, 4 and 5 tied there within 0.4 pp; 4 is the more
+# chosen on the tune seeds of bench/seeds.py (3, 4 and 5 tied there within 0.7 pp; 4 is the more
 # conservative against a biased mask), not on a report seed; results in bench/reports/heldout.md.
 RULE_OUT_Z_DEFAULT = 4.0
 
