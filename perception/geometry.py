@@ -119,6 +119,14 @@ def erode_mask(mask: np.ndarray, erode_px: int) -> np.ndarray:
     return cv2.erode(m.astype(np.uint8), k, borderValue=0).astype(bool)
 
 
+def fill_holes(mask: np.ndarray) -> np.ndarray:
+    """bool mask with every enclosed hole filled (a nut's bore: the part's outline)."""
+    m = np.asarray(mask, dtype=bool).astype(np.uint8)
+    cnts, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    cv2.drawContours(m, cnts, -1, 1, thickness=-1)
+    return m > 0
+
+
 def _robust_keep(values: np.ndarray, k: float, floor: float) -> np.ndarray:
     med = np.median(values)
     sigma = 1.4826 * np.median(np.abs(values - med))

@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 
 from perception.frames import Intrinsics
+from perception.geometry import fill_holes
 
 
 @dataclass(frozen=True)
@@ -29,14 +30,6 @@ class SplitParams:
 
     neck_m: float = 0.003
     min_core_fraction: float = 0.06
-
-
-def _filled(mask: np.ndarray) -> np.ndarray:
-    m = mask.astype(np.uint8)
-    cnts, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    out = np.zeros_like(m)
-    cv2.drawContours(out, cnts, -1, 1, thickness=-1)
-    return out
 
 
 def split_component(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrinsics: Intrinsics,
@@ -55,7 +48,7 @@ def split_component(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray, intrin
     y0, y1 = max(ys.min() - pad, 0), min(ys.max() + pad + 1, m.shape[0])
     x0, x1 = max(xs.min() - pad, 0), min(xs.max() + pad + 1, m.shape[1])
     sub = m[y0:y1, x0:x1]
-    core = cv2.erode(_filled(sub), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
+    core = cv2.erode(fill_holes(sub).astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
     n, lab, stats, _ = cv2.connectedComponentsWithStats(core, connectivity=8)
     big = [i for i in range(1, n) if stats[i, cv2.CC_STAT_AREA] >= params.min_core_fraction * sub.sum()]
     if len(big) < 2:

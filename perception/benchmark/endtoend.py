@@ -34,6 +34,7 @@ from perception.benchmark.dataset import ImageTier, Instance
 from perception.benchmark.layout import LayoutError
 from perception.benchmark.metrics import mask_iou_matrix
 from perception.frames import Detection, RGBDFrame
+from perception.preprocess import mask_box
 
 if TYPE_CHECKING:
     from perception.recognizer import Recognition, Recognizer
@@ -189,10 +190,7 @@ def tier_probes(tier: ImageTier) -> tuple[str, ...]:
 
 
 def _box_xyxy(mask: np.ndarray) -> np.ndarray:
-    ys, xs = np.nonzero(mask)
-    if ys.size == 0:
-        return np.zeros(4)
-    return np.array([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1], np.float64)
+    return np.array(mask_box(mask), np.float64) if np.any(mask) else np.zeros(4)
 
 
 def _extents(recognition: Recognition) -> tuple[float, float] | None:

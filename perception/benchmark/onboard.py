@@ -24,7 +24,7 @@ from tqdm import tqdm
 from perception.benchmark import layout as L
 from perception.benchmark.dataset import TurntableVideo
 from perception.frames import RGBDFrame
-from perception.geometry import MeasureParams, Measurement, measure, pixel_rays
+from perception.geometry import MeasureParams, Measurement, fill_holes, measure, pixel_rays
 from perception.mask_grow import ColourGrowParams, grow_mask
 from perception.segment_depth import DepthSegmenterParams, fit_plane_ransac
 from perception.size_profile import SIGMA_FLOOR, SizeProfile
@@ -106,14 +106,6 @@ def part_mask(frame: RGBDFrame, roi: np.ndarray, params: TurntableMaskParams = T
     if params.colour_grow is None:
         return mask
     return grow_mask(frame.rgb, d, mask, np.zeros_like(mask), K, params.colour_grow)
-
-
-def fill_holes(mask: np.ndarray) -> np.ndarray:
-    """bool mask with every enclosed hole filled."""
-    m = mask.astype(np.uint8)
-    cnts, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    cv2.drawContours(m, cnts, -1, 1, thickness=-1)
-    return m > 0
 
 
 def iou(a: np.ndarray, b: np.ndarray) -> float:
