@@ -7,6 +7,12 @@ event; the FAULT handler stops the arm, records why and recovers (automatically 
 simulation, after an operator's confirmation on hardware). Ctrl-C becomes "stop": the arm
 decelerates, the driver's script stops, the camera closes and the records are flushed.
 
+An operator console (cell/console/) watches through `observers` (told of every transition, decision,
+cycle record and fault on this thread; they only queue) and steers through `controls`, whose every
+request the transition table allowed (cell.states.operator_refusal): INIT waits for "start", a
+pause holds the cell between states (and the arm, which the console pauses, along its path), a
+stop ends it; time spent waiting for the operator is not counted against a state's timeout.
+
 Every motion is planned and checked before the first setpoint leaves (PLAN plans and checks
 the hover, drop and return moves together; LOOK_AGAIN the move to a second view and back).
 
@@ -26,7 +32,7 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from cell.annotation import LOOKED_AT, cycle_target_mark
+from cell.annotation import LOOKED_AT, TARGET, cycle_target_mark
 from cell.backproject import compensate_goal, hover_pose, major_axis_yaw_in_base, part_point_in_base
 from cell.config import CellConfig
 from cell.policies import selection_policy
@@ -54,6 +60,30 @@ MAX_STALE_FRAMES = 5
 
 class CellFault(RuntimeError):
     """A fault of the cell itself (a state timed out, the camera gave up, bad state)."""
+
+
+class OperatorStop(Exception):
+    """The operator asked the cell to stop (the console's Stop, between states)."""
+
+
+class OperatorControls(Protocol):
+    """The operator's requests as the runner reads them (cell/console/controls.py), thread-safe.
+    Every wait returns on a stop request."""
+
+    def hold(self, state: State) -> bool:
+        """Wait while the operator holds the cell paused; True when a stop was asked for."""
+        ...
+
+    def wait_start(self) -> str:
+        """Wait in INIT for the operator's "start" (returned), or "stop"."""
+        ...
+
+    def stop_requested(self) -> bool:
+        ...
+
+    def waited_s(self) -> float:
+        """Seconds the cell has waited for the operator so far (paused, before start): not a hung state."""
+        ...
 
 
 class SimTruth(Protocol):
@@ -178,6 +208,8 @@ class CellRunner:
         self._rest: tuple | None = None           # (s, clock domain) on the camera's clock when the arm last came to rest
         self._camera_suspect = False              # the last fault came from the camera: restart it in FAULT
         self._camera_events_seen = 0
+        self.observers: list[Callable[[str, dict], None]] = []   # told of every transition etc. (_notify)
+        self.controls: OperatorControls | None = None             # the console's operator requests
         self._handlers = {
             State.INIT: self._init, State.HOME: self._home, State.CAPTURE: self._capture,
             State.CLASSIFY: self._classify, State.SELECT: self._select, State.BACKPROJECT: self._backproject,
@@ -191,8 +223,11 @@ class CellRunner:
     def run(self) -> dict:
         """Run to DONE or STOPPED; returns the summary (also written to the run directory)."""
         try:
+            self._notify("state", state=self.state.value, previous=None, event=None)
             while self.state not in TERMINAL:
-                self.state = next_state(self.state, self._step(self.state))
+                previous, event = self.state, self._step(self.state)
+                self.state = next_state(previous, event)
+                self._notify("state", state=self.state.value, previous=previous.value, event=event)
         finally:
             self._shutdown()
         summary = self.summary()
@@ -201,27 +236,67 @@ class CellRunner:
 
     def _step(self, state: State) -> str:
         t0, sim0, camera_events0 = time.perf_counter(), self._sim_time(), len(self._camera_events())
+        controls = self.controls
+        waited0 = controls.waited_s() if controls is not None else 0.0
         try:
+            if controls is not None and controls.hold(state):
+                raise OperatorStop(f"before {state.value}")
             event = self._handlers[state]()
-            elapsed = time.perf_counter() - t0
+            # time spent waiting for the operator (paused, before start) is not a hung state
+            elapsed = time.perf_counter() - t0 - ((controls.waited_s() - waited0) if controls is not None else 0.0)
             # a camera that was lost and came back spent its own bounded reconnect window (the
             # camera driver's); that wait is not a hung state
             reconnected = any(e["event"] == "reconnected" for e in self._camera_events()[camera_events0:])
             if elapsed > self.cfg.state_timeout_s and state is not State.FAULT and not reconnected:
                 raise CellFault(f"state {state.value} took {elapsed:.1f} s (timeout {self.cfg.state_timeout_s:.1f} s)")
-        except KeyboardInterrupt:
-            self._last_fault = f"operator stop (Ctrl-C) in {state.value}"
+        except (KeyboardInterrupt, OperatorStop) as err:
+            self._last_fault = f"operator stop ({'console' if isinstance(err, OperatorStop) else 'Ctrl-C'}) in {state.value}"
             event = "stop"
         except (ArmError, CameraTimeout, CameraError, CellFault, PerceptionError, PlanRejected, Unreachable) as err:
-            self._last_fault = f"{state.value}: {type(err).__name__}: {err}"
-            self._camera_suspect |= isinstance(err, (CameraTimeout, CameraError))
-            event = "fault"
+            if controls is not None and controls.stop_requested():    # the arm stopped on the operator's request
+                self._last_fault = f"operator stop (console) in {state.value}: {err}"
+                event = "stop"
+            else:
+                self._last_fault = f"{state.value}: {type(err).__name__}: {err}"
+                self._camera_suspect |= isinstance(err, (CameraTimeout, CameraError))
+                event = "fault"
         cycle = self._cycle
         cycle.states.append({"state": state.value, "event": event, "t_wall_s": time.perf_counter() - t0,
                              "t_sim_s": self._sim_time() - sim0, "at": time.time()})
+        if state in (State.CLASSIFY, State.SELECT, State.BACKPROJECT, State.CLASSIFY_AGAIN) and event != "fault":
+            self._notify_decision(state)
         if cycle.ended:
             self._finish_cycle()
         return event
+
+    def _notify(self, kind: str, **payload) -> None:
+        """Tell each observer (the console) what happened, on this thread: kind "state" (state,
+        previous, event: names), "decision" (see _notify_decision), "cycle" (record: the cycle's
+        record as written), "fault" (cycle, why). An observer must return at once (queue, never
+        render or send here); one that raises is logged and the cell goes on."""
+        for observe in self.observers:
+            try:
+                observe(kind, payload)
+            except Exception as err:  # noqa: BLE001 - an observer never stops the cell
+                self.log(f"observer {observe!r} failed on {kind!r}: {err}")
+
+    def _notify_decision(self, state: State) -> None:
+        """A "decision": the frame a decision was made on (RGBDFrame, not copied: frames are not
+        changed after capture), its judgements, the highlighted one (index or None) as `role`
+        (cell.annotation TARGET / LOOKED_AT) with its `mark` (cell.annotation.TargetMark or None),
+        as the run's saved capture images draw them."""
+        if not self.observers:
+            return
+        c = self._cycle
+        if state is State.CLASSIFY_AGAIN:
+            look = c.look
+            frame, judgements, highlight, role, mark = look.frame, look.judgements, look.matched, LOOKED_AT, None
+        else:
+            frame, judgements, role = c.frame, c.judgements, TARGET
+            highlight = c.target.index if c.target is not None else None
+            mark = cycle_target_mark(c, self.dev.T_flange_cam, self.dev.recognizer)
+        self._notify("decision", cycle=c.index, state=state.value, frame=frame, judgements=list(judgements),
+                     highlight=highlight, role=role, mark=mark)
 
     def _sim_time(self) -> float:
         world = getattr(self.dev.arm, "world", None)
@@ -234,6 +309,8 @@ class CellRunner:
         status = self.dev.arm.status()
         if status.state is not ArmState.OK:
             raise CellFault(f"arm not ready: {status.state.value} {status.fault}")
+        if self.controls is not None:
+            return self.controls.wait_start()        # "start" (or "stop") from the operator
         return "ok"
 
     def _home(self) -> str:
@@ -455,6 +532,7 @@ class CellRunner:
         why = self._last_fault
         self.log(f"FAULT: {why}")
         self.faults.append({"cycle": c.index, "why": why, "at": time.time()})
+        self._notify("fault", cycle=c.index, why=why)
         c.outcome = "fault"
         c.ended = True
         self._safe_stop()
@@ -642,6 +720,7 @@ class CellRunner:
             "cycle_time_s": motion_s + compute_s, "motion_time_s": motion_s, "compute_time_s": compute_s,
         }
         self.rec.write_cycle(record)
+        self._notify("cycle", record=record)
         if c.outcome in ("identified", "wrong", "pointed"):
             self.log(f"cycle {c.index}: {c.outcome} {record['target_class']}"
                      + (f" (true {record['true_class']}, {c.pointing_error_mm:.2f} mm)" if c.truth else "")

@@ -22,6 +22,13 @@ left to look at again), "look_again" (a not-sure part gets its second look), "st
 not the class asked for: try the next one), "finished" (the selection policy is satisfied),
 "fault", "recovered", "stop" (operator / Ctrl-C), "give_up" (too many faults). A fault during
 FAULT's own recovery stops the cell.
+
+Operator events (the terminal, or the browser console's buttons, cell/console/) are checked
+against this table like any other (`operator_refusal`): "start" leaves INIT (a cell with a
+console waits there for it), "stop" is in every row, "recovered" only in FAULT's (the operator's
+"recovery done" on hardware). "pause" and "resume" change no state: they hold the cell where it is
+(the arm decelerates along its path and holds, no state advances) and release it, in every state
+of PAUSABLE.
 """
 from __future__ import annotations
 
@@ -51,7 +58,7 @@ S = State
 _ALWAYS = {"fault": S.FAULT, "stop": S.STOPPED}
 
 TRANSITIONS: dict[State, dict[str, State]] = {
-    S.INIT: {"ok": S.HOME, **_ALWAYS},
+    S.INIT: {"ok": S.HOME, "start": S.HOME, **_ALWAYS},
     S.HOME: {"ok": S.CAPTURE, **_ALWAYS},
     S.CAPTURE: {"ok": S.CLASSIFY, "retry": S.CAPTURE, **_ALWAYS},
     S.CLASSIFY: {"ok": S.SELECT, "empty": S.DONE, **_ALWAYS},
@@ -71,6 +78,8 @@ TRANSITIONS: dict[State, dict[str, State]] = {
 }
 
 TERMINAL = frozenset({S.DONE, S.STOPPED})
+PAUSABLE = frozenset(set(State) - TERMINAL - {S.FAULT})   # FAULT has stopped the arm: "recovered" or "stop"
+OPERATOR_EVENTS = ("start", "pause", "resume", "stop", "recovered")
 
 
 class IllegalTransition(RuntimeError):
@@ -84,3 +93,17 @@ def next_state(state: State, event: str) -> State:
     except KeyError as err:
         allowed = ", ".join(TRANSITIONS[state]) or "none (terminal)"
         raise IllegalTransition(f"event {event!r} is not allowed in state {state.value}; allowed: {allowed}") from err
+
+
+def operator_refusal(state: State, event: str) -> str:
+    """Why the operator's `event` (one of OPERATOR_EVENTS) is refused in `state` ('' when the
+    table allows it; "pause" / "resume" are allowed in PAUSABLE states, see the module docstring)."""
+    if event not in OPERATOR_EVENTS:
+        return f"{event!r} is not an operator event; the operator's are {', '.join(OPERATOR_EVENTS)}"
+    if event in ("pause", "resume"):
+        return "" if state in PAUSABLE else f"{event!r} is not allowed in state {state.value} (nothing moves there)"
+    if event in TRANSITIONS[state]:
+        return ""
+    allowed = ", ".join(e for e in OPERATOR_EVENTS if e in TRANSITIONS[state]
+                        or (e in ("pause", "resume") and state in PAUSABLE)) or "none (terminal)"
+    return f"event {event!r} is not allowed in state {state.value}; the operator's allowed there: {allowed}"
