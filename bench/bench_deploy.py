@@ -27,7 +27,8 @@ import numpy as np
 from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from seeds import ARMS_DEPLOY_SEEDS, REPORT_DEPLOY_SEEDS, SPENT_DEPLOY_SEEDS, TUNE_DEPLOY_SEEDS  # noqa: E402
+from seeds import (ARMS_DEPLOY_SEEDS, ONBOARD_LIVE_DEPLOY_SEEDS, REPORT_DEPLOY_SEEDS, SPENT_DEPLOY_SEEDS,  # noqa: E402
+                   TEACH_DEPLOY_SEEDS, TUNE_DEPLOY_SEEDS)
 
 from sim.parts import PROBE_CLASSES, TRAINING_CLASSES  # noqa: E402
 from sim.scenes import PAPER_SCENES  # noqa: E402
@@ -118,9 +119,10 @@ def print_table(groups: dict[str, dict]) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", choices=("tune", "spent", "report", "arms"), default="tune",
+    ap.add_argument("--seeds", choices=("tune", "spent", "report", "arms", "teach", "onboard_live"), default="tune",
                     help="seed set from bench/seeds.py (default tune; spent: an earlier report round, now "
-                         "diagnosis data; report only for the held-out numbers; arms: the arm comparison's)")
+                         "diagnosis data; report only for the held-out numbers; arms: the arm comparison's; "
+                         "teach / onboard_live: issue 15's acceptance of taught inventories)")
     ap.add_argument("--sets", choices=("paper", "random", "both"), default="both")
     ap.add_argument("--n-seeds", type=int, default=None, help="use only the first N seeds of the set")
     ap.add_argument("--drop", choices=("stable", "random"), default="stable",
@@ -135,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="two scenes (smoke test)")
     args = ap.parse_args(argv)
     seeds = {"tune": TUNE_DEPLOY_SEEDS, "spent": SPENT_DEPLOY_SEEDS, "report": REPORT_DEPLOY_SEEDS,
-             "arms": ARMS_DEPLOY_SEEDS}[args.seeds]
+             "arms": ARMS_DEPLOY_SEEDS, "teach": TEACH_DEPLOY_SEEDS, "onboard_live": ONBOARD_LIVE_DEPLOY_SEEDS}[args.seeds]
     if args.n_seeds is not None:
         seeds = seeds[:args.n_seeds]
     jobs = scene_jobs(args.sets, seeds)

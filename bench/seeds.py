@@ -22,6 +22,13 @@ before it is run, becomes REPORT_*.
 ARMS_DEPLOY: scene seeds for comparing the arms (issue 19: the same part sets on the UR3e, UR5e
 and UR10e configs of bench/arms/), fixed 2026-12-20 before any run on them; nothing was tuned
 for any arm.
+
+TEACH_DEPLOY / ONBOARD_LIVE_DEPLOY: scene seeds for issue 15's acceptance, fixed 2026-12-20
+before any run on them and used for nothing else: `caliper-cell sim` with the paper's part sets on
+an inventory whose screw_h and screw_i were taught on the simulated cell (`caliper-cell teach
+--sim`), beside the shipped inventory on the same scenes (TEACH_DEPLOY); and with the inventory
+that `caliper-cell onboard --live --sim` builds from nothing (ONBOARD_LIVE_DEPLOY). The teach
+view set and gates (cell/teach.py) were chosen before these seeds were run and are not tuned on them.
 """
 from __future__ import annotations
 
@@ -33,3 +40,5 @@ TUNE_DEPLOY_SEEDS: tuple[int, ...] = tuple(range(1000, 1010))
 REPORT_DEPLOY_SEEDS: tuple[int, ...] = tuple(range(6000, 6030))
 SPENT_DEPLOY_SEEDS: tuple[int, ...] = tuple(range(5000, 5030))
 ARMS_DEPLOY_SEEDS: tuple[int, ...] = tuple(range(7000, 7030))
+TEACH_DEPLOY_SEEDS: tuple[int, ...] = tuple(range(8000, 8010))
+ONBOARD_LIVE_DEPLOY_SEEDS: tuple[int, ...] = tuple(range(8100, 8110))
