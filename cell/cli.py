@@ -18,6 +18,7 @@ COMMANDS: tuple[str, ...] = (
     "cell.commands.calibrate",
     "cell.commands.recognize",
     "cell.commands.enroll",
+    "cell.commands.teach",
     "cell.commands.export_dinov2",
     "cell.commands.scene",
     "cell.commands.tiers",
