@@ -393,10 +393,14 @@ class ToolSpeedPlanner(TrajectoryPlanner):
     """A `TrajectoryPlanner` whose every segment keeps the tool points of `checker` under its
     tool speed bound, so the checker's "tool speed" refusal is a fault, not the normal case.
 
-    A segment planned at `speed_fraction` f whose fastest tool point would exceed
-    `margin` x the bound is re-planned at f x margin x bound / peak. Scaling the joint limits
-    (vel f, acc f^2, jerk f^3) time-scales a ruckig rest-to-rest profile, so every Cartesian speed
-    scales by the same factor; the path is unchanged (straight lines stay straight).
+    A segment planned at `speed_fraction` f whose fastest tool point would exceed `margin` x the
+    bound is re-planned with its velocity bound (joint speeds, and a line's TCP speed) capped by
+    k = margin x bound / peak, repeatedly, its acceleration and jerk bounds left at f's: the profile
+    cruises at the tool speed bound instead of creeping, so it takes about half the time of slowing
+    the whole profile down (scaling all of f's bounds, which time-scales it). Should the cap not
+    bring the peak under the bound (a profile whose peak is not at cruise), the whole profile is
+    slowed down instead: speed fraction f x margin x bound / peak, repeatedly. A line stays a line
+    either way; a joint segment keeps its end points (ruckig re-synchronises the joints).
     """
 
     def __init__(self, model: ArmModel, checker: PlanChecker, dt: float = CONTROL_PERIOD_S["e-series"],
@@ -407,30 +411,36 @@ class ToolSpeedPlanner(TrajectoryPlanner):
         self.checker, self.margin = checker, float(margin)
 
     def joint(self, q_start: np.ndarray, q_goal: np.ndarray, speed_fraction: float = 1.0,
-              label: str = "joint") -> Plan:
-        return self._bounded(super().joint, q_start, q_goal, speed_fraction, label)
+              label: str = "joint", velocity_scale: float = 1.0) -> Plan:
+        return self._bounded(super().joint, q_start, q_goal, speed_fraction, label, velocity_scale)
 
     def linear(self, q_start: np.ndarray, T_base_tcp_goal: np.ndarray, speed_fraction: float = 1.0,
-               label: str = "linear") -> Plan:
-        return self._bounded(super().linear, q_start, T_base_tcp_goal, speed_fraction, label)
+               label: str = "linear", velocity_scale: float = 1.0) -> Plan:
+        return self._bounded(super().linear, q_start, T_base_tcp_goal, speed_fraction, label, velocity_scale)
 
-    def _bounded(self, make, start, goal, speed_fraction: float, label: str) -> Plan:
-        plan = make(start, goal, speed_fraction, label)
+    def _bounded(self, make, start, goal, speed_fraction: float, label: str, velocity_scale: float) -> Plan:
+        plan = make(start, goal, speed_fraction, label, velocity_scale)
         v_max = self.checker.max_tool_speed_mps
         if v_max is None:
             return plan
-        f = float(speed_fraction)
-        for _ in range(8):
+        aim = v_max * self.margin
+        for retime in ("velocity", "whole profile"):
+            f, k = float(speed_fraction), float(velocity_scale)
+            for _ in range(8):
+                peak = float(self.checker.tool_speeds(plan).max())
+                if peak <= aim:
+                    return plan
+                if retime == "velocity":
+                    k *= aim / peak
+                else:
+                    f *= aim / peak
+                plan = make(start, goal, f, label, k)
+            # the peak need not fall in proportion (a profile limited by another bound): the
+            # margin is the aim, the limit the checker enforces is the bound
             peak = float(self.checker.tool_speeds(plan).max())
-            if peak <= v_max * self.margin:
+            if peak <= v_max:
                 return plan
-            f *= v_max * self.margin / peak
-            plan = make(start, goal, f, label)
-        # the peak need not fall in proportion to f (a profile limited by another bound): the
-        # margin is the aim, the limit the checker enforces is the bound
-        peak = float(self.checker.tool_speeds(plan).max())
-        if peak <= v_max:
-            return plan
+            plan = make(start, goal, speed_fraction, label, velocity_scale)
         raise PlanRejected("tool speed", f"segment {label!r} still moves a tool point at {peak:.3f} m/s after "
                            f"re-timing to speed fraction {f:.3g} (limit {v_max:.3f} m/s)", segment=label)
 

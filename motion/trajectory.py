@@ -63,6 +63,11 @@ class JointLimits:
         return replace(self, qd_max=self.qd_max * f, qdd_max=self.qdd_max * f**2,
                        qddd_max=self.qddd_max * f**3)
 
+    def velocity_capped(self, velocity_scale: float) -> "JointLimits":
+        """The same limits with only the velocity bound times `velocity_scale` in (0, 1]: a profile
+        that cruises slower but ramps as fast (acceleration and jerk bounds unchanged)."""
+        return replace(self, qd_max=self.qd_max * _velocity_scale(velocity_scale))
+
 
 @dataclass(frozen=True)
 class CartesianLimits:
@@ -78,6 +83,17 @@ class CartesianLimits:
     def scaled(self, speed_fraction: float) -> "CartesianLimits":
         f = validate_speed_fraction(speed_fraction)
         return CartesianLimits(self.v_max * f, self.a_max * f**2, self.j_max * f**3)
+
+    def velocity_capped(self, velocity_scale: float) -> "CartesianLimits":
+        """The speed bound times `velocity_scale` in (0, 1]; acceleration and jerk unchanged."""
+        return CartesianLimits(self.v_max * _velocity_scale(velocity_scale), self.a_max, self.j_max)
+
+
+def _velocity_scale(k: float) -> float:
+    k = float(k)
+    if not (math.isfinite(k) and 0.0 < k <= 1.0):
+        raise ValueError(f"velocity_scale must be in (0, 1], got {k!r}")
+    return k
 
 
 @dataclass(frozen=True)
@@ -278,10 +294,11 @@ class TrajectoryPlanner:
                                   lim.qddd_max, lim.q_min, lim.q_max, discrete=False).duration)
 
     def joint(self, q_start: np.ndarray, q_goal: np.ndarray, speed_fraction: float = 1.0,
-              label: str = "joint") -> Plan:
+              label: str = "joint", velocity_scale: float = 1.0) -> Plan:
         """Rest-to-rest joint move q_start -> q_goal (6,) rad, time-optimal under the limits
-        scaled by `speed_fraction`, sampled every dt; the last sample is exactly q_goal at rest."""
-        lim = self.limits.scaled(speed_fraction)
+        scaled by `speed_fraction` (their velocity bound also by `velocity_scale`, see
+        JointLimits.velocity_capped), sampled every dt; the last sample is exactly q_goal at rest."""
+        lim = self.limits.scaled(speed_fraction).velocity_capped(velocity_scale)
         q0 = self._q_in_limits(q_start, "start")
         q1 = self._q_in_limits(q_goal, f"goal of {label!r}")
         optimal = self.optimal_joint_duration(q0, q1, lim)
@@ -305,16 +322,17 @@ class TrajectoryPlanner:
 
     # -- linear (Cartesian) segments -------------------------------------------------------
     def linear(self, q_start: np.ndarray, T_base_tcp_goal: np.ndarray,
-               speed_fraction: float = 1.0, label: str = "linear") -> Plan:
-        """Straight-line TCP move from FK(q_start) to T_base_tcp_goal with fixed orientation.
+               speed_fraction: float = 1.0, label: str = "linear", velocity_scale: float = 1.0) -> Plan:
+        """Straight-line TCP move from FK(q_start) to T_base_tcp_goal with fixed orientation, under
+        the limits scaled by `speed_fraction` (their speed bounds also by `velocity_scale`).
 
         Raises ValueError if the goal's orientation differs from the start's, PlanRejected if
         a point of the line is unreachable, the IK branch would change on the way, or the joint
         limits cannot be met.
         """
         f = validate_speed_fraction(speed_fraction)
-        lim = self.limits.scaled(f)
-        clim = self.cartesian_limits.scaled(f)
+        lim = self.limits.scaled(f).velocity_capped(velocity_scale)
+        clim = self.cartesian_limits.scaled(f).velocity_capped(velocity_scale)
         q0 = self._q_in_limits(q_start, "start")
         T0 = self.model.fk_tcp(q0)
         T1 = np.asarray(T_base_tcp_goal, dtype=float)

@@ -327,3 +327,22 @@ def test_the_cells_checker_bounds_every_tool_point_by_the_configured_speed():
     assert max(checker.check(plan).max_tool_speed_mps.values()) <= 0.18
     with pytest.raises(ConfigError, match="max_tool_speed_mm_s"):
         parse_config("[robot]\nmax_tool_speed_mm_s = 2000.0\n")
+
+
+def test_tool_speed_planner_caps_the_velocity_not_the_whole_profile():
+    """Re-timing caps the cruise speed and keeps the ramps: the segment takes less time than the
+    same segment slowed down as a whole (all of its bounds scaled) to the same tool speed peak."""
+    checker = PlanChecker(TIP, CellGeometry(camera=camera_body(T_FLANGE_CAM), max_tool_speed_mps=0.25))
+    q0 = TIP.ik(make_T(np.column_stack([EY, EZ, EX]), [0.45, 0.0, 0.5]), Q_HOME)
+    q1 = q0 + np.array([0.6, 0.0, 0.0, 0.0, 0.0, 0.0])
+    capped = ToolSpeedPlanner(TIP, checker).joint(q0, q1, 1.0, "turn q1")
+    peak = float(checker.tool_speeds(capped).max())
+    assert 0.9 * 0.25 < peak <= 0.25
+    f = 1.0
+    whole = TIP_PLANNER.joint(q0, q1, f, "turn q1")
+    for _ in range(12):             # the whole profile slowed down until its peak is the capped one's
+        f *= peak / float(checker.tool_speeds(whole).max())
+        whole = TIP_PLANNER.joint(q0, q1, f, "turn q1")
+    assert float(checker.tool_speeds(whole).max()) == pytest.approx(peak, rel=0.01)
+    assert capped.duration < 0.8 * whole.duration
+    checker.check(capped)
