@@ -19,6 +19,7 @@ COMMANDS: tuple[str, ...] = (
     "cell.commands.recognize",
     "cell.commands.enroll",
     "cell.commands.teach",
+    "cell.commands.capture",
     "cell.commands.export_dinov2",
     "cell.commands.scene",
     "cell.commands.tiers",

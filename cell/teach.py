@@ -40,9 +40,9 @@ import cv2
 import numpy as np
 
 from cell.backproject import part_point_in_base
+from cell.capture import LayoutFolder, close_devices
 from cell.config import CellConfig
 from cell.cycle import CellDevices, CellFault, CellRunner
-from cell.records import RunRecorder
 from cell.second_look import match_part, touches_border
 from motion.arm import ArmError
 from motion.errors import PlanRejected
@@ -209,52 +209,35 @@ class TerminalOperator:
 
 
 class TeachCaptures:
-    """The views of one teach run, written as they come in the benchmark layout
-    (perception/benchmark/LAYOUT.md: rgb/, depth/ 16-bit mm, intrinsics.json, annotations.json),
-    one category (the taught class). Every image record carries its view, the flange pose
-    T_base_flange (4x4, base frame, m) and joints it was taken at, whether it was accepted and why
-    not; only accepted views have an annotation, so `enroll --images DIR` enrolls exactly them."""
+    """The views of one teach run, written as they come (cell.capture.LayoutFolder: the benchmark
+    layout), one category (the taught class). Every image record carries its view (face,
+    azimuth, elevation), the flange pose T_base_flange (4x4, base frame, m) and joints it was taken
+    at, whether it was accepted and why not; only accepted views have an annotation, so
+    `enroll --images DIR` enrolls exactly them."""
 
     def __init__(self, folder: Path, name: str, coarse: str) -> None:
-        self.dir = Path(folder)
-        self.name, self.coarse = name, coarse
-        self.images: list[dict] = []
-        self.annotations: list[dict] = []
-        self.dir.mkdir(parents=True, exist_ok=True)
+        self.folder = LayoutFolder(folder, [{"id": 1, "name": name, "supercategory": coarse, "role": "probe"}])
+        self.dir, self.name = self.folder.dir, name
+        self._ids: dict[int, int] = {}           # id(capture) -> image id
 
     def add(self, c: Capture) -> None:
         """Write c's rgb and depth and rewrite annotations.json (atomically)."""
-        stem = f"f{c.view.face}_v{c.view.index:02d}"
-        c.stem = stem
-        L.write_rgb(self.dir / "rgb" / f"{stem}.png", c.frame.rgb)
-        L.write_depth(self.dir / "depth" / f"{stem}.png", c.frame.depth)
-        if not (self.dir / "intrinsics.json").is_file():
-            L.write_intrinsics(self.dir / "intrinsics.json", c.frame.intrinsics)
-        image_id = len(self.images)
-        q = c.frame.q
-        self.images.append({
-            "id": image_id, "file_name": f"rgb/{stem}.png", "depth_file": f"depth/{stem}.png",
-            "width": c.frame.intrinsics.width, "height": c.frame.intrinsics.height,
-            "intrinsics": c.frame.intrinsics.to_dict(), "face": c.view.face, "view": c.view.index,
-            "azimuth_deg": c.view.azimuth_deg, "elevation_deg": c.view.elevation_deg,
-            "T_base_flange": np.asarray(c.T_base_flange).tolist(), "q_rad": None if q is None else np.asarray(q).tolist(),
-            "accepted": c.accepted, "refused_because": c.reason or None})
+        c.stem = self.folder.next_stem(f"f{c.view.face}_v{c.view.index:02d}_")
+        image_id = self.folder.add_image(c.stem, c.frame, c.T_base_flange, face=c.view.face, view=c.view.index,
+                                         azimuth_deg=c.view.azimuth_deg, elevation_deg=c.view.elevation_deg,
+                                         accepted=c.accepted, refused_because=c.reason or None)
+        self._ids[id(c)] = image_id
         if c.accepted:
-            self.annotations.append(L.coco_annotation(len(self.annotations), image_id, 1, c.mask, face=c.view.face))
-        self.flush()
+            self.folder.annotate(image_id, self.name, c.mask, face=c.view.face)
+        self.folder.flush()
 
     def refuse(self, c: Capture, reason: str) -> None:
         """Mark an accepted capture refused after the fact (the face's size gate) and drop its mask."""
         c.accepted, c.reason = False, reason
-        image = next(im for im in self.images if im["file_name"] == f"rgb/{c.stem}.png")
-        image["accepted"], image["refused_because"] = False, reason
-        self.annotations = [a for a in self.annotations if a["image_id"] != image["id"]]
-        self.flush()
-
-    def flush(self) -> None:
-        L.write_json(self.dir / "annotations.json", {
-            "images": self.images, "annotations": self.annotations,
-            "categories": [{"id": 1, "name": self.name, "supercategory": self.coarse, "role": "probe"}]})
+        image_id = self._ids[id(c)]
+        self.folder.image(image_id).update(accepted=False, refused_because=reason)
+        self.folder.drop_annotations(image_id)
+        self.folder.flush()
 
 
 def contact_sheet(captures: Sequence[Capture], path: Path, columns: int = 6, thumb_px: int = 240) -> Path:
@@ -392,7 +375,8 @@ class TeachRoutine(CellRunner):
                  log: Callable[[str], None] = print, on_view: Callable[[Capture], None] | None = None) -> None:
         """`on_view(capture)` is called after each view is taken and written (progress)."""
         self.captures_store = TeachCaptures(captures_dir, name, coarse)
-        super().__init__(devices, config, RunRecorder(self.captures_store.dir / "run"), max_cycles=1, log=log)
+        # no recorder: the routine writes no cycle records, only its captures and teach.json
+        super().__init__(devices, config, None, max_cycles=1, log=log)  # type: ignore[arg-type]
         self.name, self.coarse, self.params = name, coarse, params
         self.operator = operator if operator is not None else TerminalOperator(log=log)
         self.replace = replace
@@ -431,7 +415,7 @@ class TeachRoutine(CellRunner):
             r.status, r.reason = "fault", f"{type(err).__name__}: {err}; the inventory is unchanged"
             self._safe_stop()
         finally:
-            self._close_devices()
+            close_devices(self.dev, self.log)
             if r.captures:
                 r.contact_sheet = str(contact_sheet(r.captures, self.captures_store.dir / "contact_sheet.png"))
             r.wall_s = time.perf_counter() - t0
@@ -557,14 +541,6 @@ class TeachRoutine(CellRunner):
                             provenance={"captures": r.captures_dir, "faces": r.faces, "views": len(ok)})
         r.n_support, r.n_reliable = report.n_support, report.n_reliable
         r.separability = separability_report(rec, self.name)
-
-    def _close_devices(self) -> None:
-        for close in (self.dev.camera.stop, self.dev.arm.close):
-            try:
-                close()
-            except Exception as err:   # noqa: BLE001 - shutdown must reach every device
-                self.log(f"shutdown: {close.__qualname__} failed: {err}")
-        self.rec.close()
 
 
 class SimOperator:
