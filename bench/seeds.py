@@ -29,6 +29,11 @@ an inventory whose screw_h and screw_i were taught on the simulated cell (`calip
 --sim`), beside the shipped inventory on the same scenes (TEACH_DEPLOY); and with the inventory
 that `caliper-cell onboard --live --sim` builds from nothing (ONBOARD_LIVE_DEPLOY). The teach
 view set and gates (cell/teach.py) were chosen before these seeds were run and are not tuned on them.
+
+THROUGHPUT_DEPLOY: scene seeds for issue 16's acceptance (the throughput cycle against the
+stop-and-go one, `bench/bench_cell.py --seeds report`: paper part set (S mod 3) + 1 settled with
+seed S, as `caliper-cell sim --seed S`), fixed 2026-12-20 before any run on them. The re-check's
+threshold (cell/recheck.py) and the cycle's shape were chosen on TUNE_DEPLOY scenes only.
 """
 from __future__ import annotations
 
@@ -42,3 +47,4 @@ SPENT_DEPLOY_SEEDS: tuple[int, ...] = tuple(range(5000, 5030))
 ARMS_DEPLOY_SEEDS: tuple[int, ...] = tuple(range(7000, 7030))
 TEACH_DEPLOY_SEEDS: tuple[int, ...] = tuple(range(8000, 8010))
 ONBOARD_LIVE_DEPLOY_SEEDS: tuple[int, ...] = tuple(range(8100, 8110))
+THROUGHPUT_DEPLOY_SEEDS: tuple[int, ...] = tuple(range(9000, 9020))
