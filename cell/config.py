@@ -28,6 +28,10 @@ from cell.layout import (DROP_TCP_MM, DROP_TCP_RPY_DEG, HOME_CAMERA_HEIGHT_MM, H
 from cell.policies import class_policy_names, policy_names, selection_policy
 
 CONTROL_FREQUENCIES_HZ = (125.0, 500.0)   # CB3 and e-Series
+# [cycle] mode: stop_and_go (one capture, one part, the drop pose and home each time) or throughput
+# (every sure part of one capture in turn, a re-check before each, home = capture = exit pose):
+# cell/states.py draws both, bench/bench_cell.py measures both.
+CYCLE_MODES = ("stop_and_go", "throughput")
 # The second look's camera distance above the part (m): inside the D455's depth range (Min-Z
 # 0.52 m at 1280 x 720, sim/d455.py) with the part's height and the depth noise to spare.
 SECOND_LOOK_DISTANCE_M = 0.58
@@ -110,6 +114,7 @@ class CellConfig:
     second_look: bool = True            # look again from above a part before reporting it not sure
     second_look_distance_m: float = SECOND_LOOK_DISTANCE_M
     second_look_match_m: float = 0.025  # the part in the second view: within this of the home point (m)
+    cycle_mode: str = "stop_and_go"     # CYCLE_MODES
     source: str = "<defaults>"
 
     @cached_property
@@ -211,6 +216,7 @@ state_timeout_s = 30.0         # any state running longer than this faults the c
 second_look = true             # a part the cell is not sure of gets a view centred over it first
 second_look_distance_mm = {SECOND_LOOK_DISTANCE_M * 1000:.1f}   # camera above the part, {_LOOK_MM[0]:.0f}-{_LOOK_MM[1]:.0f} (D455 Min-Z 520)
 second_look_match_mm = 25.0    # the part in the second view lies within this of the home view's point
+mode = "stop_and_go"           # stop_and_go: capture, point, drop, home for each part | throughput: every sure part of one capture in turn, each re-checked first
 """
 
 
@@ -228,7 +234,7 @@ CONFIG_KEYS: dict[str, tuple[str, ...]] = {
                     "min_posterior", "max_size_z", "max_appearance_gap", "max_size_joint_z"),
     "board": ("squares_x", "squares_y", "square_mm", "marker_mm", "dictionary", "legacy"),
     "cycle": ("capture_retries", "state_timeout_s", "second_look", "second_look_distance_mm",
-              "second_look_match_mm"),
+              "second_look_match_mm", "mode"),
 }
 ARRAY_SECTIONS = ("obstacles",)          # written as [[obstacles]] tables, each with CONFIG_KEYS' keys
 # The sections a hardware run needs from the file, and what their defaults (the simulated cell's) would do
@@ -677,6 +683,7 @@ def parse_settings(text: str, path: str = "<string>") -> ParsedConfig:
                      f"Min-Z (520 mm), and the part's top stands above the table; {SECOND_LOOK_DISTANCE_M * 1000:.0f} "
                      "is the default")
     match_mm = r.length_mm("cycle", "second_look_match_mm", d.second_look_match_m * 1000, 2.0, 100.0)
+    cycle_mode = r.string("cycle", "mode", d.cycle_mode, CYCLE_MODES)
     config = CellConfig(
         robot_host=host, robot_serial=serial, max_tool_speed_mps=speed_mm_s / 1000,
         payload_kg=payload_kg, payload_cog_m=payload_cog_mm / 1000,
@@ -691,7 +698,7 @@ def parse_settings(text: str, path: str = "<string>") -> ParsedConfig:
         selection_policy=policy, requested_class=requested, **recognition,
         board=board, capture_retries=capture_retries, state_timeout_s=state_timeout_s,
         second_look=second_look, second_look_distance_m=look_mm / 1000, second_look_match_m=match_mm / 1000,
-        source=path,
+        cycle_mode=cycle_mode, source=path,
     )
     _check_poses(r, config)
     order = {s: n for n, s in enumerate(CONFIG_KEYS)}

@@ -14,7 +14,18 @@ pause holds the cell between states (and the arm, which the console pauses, alon
 stop ends it; time spent waiting for the operator is not counted against a state's timeout.
 
 Every motion is planned and checked before the first setpoint leaves (PLAN plans and checks
-the hover, drop and return moves together; LOOK_AGAIN the move to a second view and back).
+the hover, drop and return moves together; LOOK_AGAIN the move to a second view and back; in the
+throughput cycle PLAN the move to above the target, the approach and the retreat together, and
+EXIT its one move home before it starts).
+
+Two cycles (`[cycle] mode`, cell/states.py draws both): stop_and_go captures at home, points at
+one part, moves to the drop pose and returns home for each part; throughput points at every sure
+part of one capture in turn, straight from one to the next at the approach height, re-checking
+before each approach that the part is still where its capture saw it (cell/recheck.py: a moved
+part sends the cell back to capture and classify again), and returns home (the capture pose,
+also the exit pose) only to capture again. A part's cycle record then holds the states from the
+SELECT that chose it to its RETREAT (the EXIT, capture and classification that preceded it
+included), so a run's time is the sum of its cycles' times.
 
 A part the cell is not sure of gets one second look per run (cell/second_look.py): a view
 centred over it, captured from above, and a decision over both views. The arm captures there
@@ -36,11 +47,12 @@ from cell.annotation import LOOKED_AT, TARGET, cycle_target_mark
 from cell.backproject import compensate_goal, hover_pose, major_axis_yaw_in_base, part_point_in_base
 from cell.config import CellConfig
 from cell.policies import selection_policy
+from cell.recheck import RecheckResult, recheck, sample as recheck_sample
 from cell.safety import cell_planner
 from cell.records import RunRecorder, summary_table
 from cell.second_look import SAME_PART_M, fuse_views, match_part, out_of_view, touches_border, view_pose, view_summary
 from cell.selection import Judgement, judge, select_target
-from cell.states import TERMINAL, State, next_state
+from cell.states import COMPUTING, MOVING, TERMINAL, State, next_state
 from motion.arm import Arm, ArmDisconnected, ArmError, ArmState, ExecutionReport
 from motion.checks import PlanChecker
 from motion.errors import PlanRejected
@@ -56,6 +68,10 @@ RECOVERY_SPEED_FRACTION = 0.1
 # Frames in a row a capture may drop for having been exposed before the arm came to rest (a
 # pipeline's queued frame set, exposed while the arm moved) before it faults.
 MAX_STALE_FRAMES = 5
+# The throughput cycle: a part whose re-check failed this many times where a fresh capture saw
+# it again (the check cannot confirm it, e.g. in the arm's shadow) is left on the table, reported
+# in the cycle's `skipped`, rather than re-captured for ever.
+MAX_RECHECK_FAILURES = 2
 
 
 class CellFault(RuntimeError):
@@ -169,6 +185,8 @@ class _Cycle:
     skipped: list = field(default_factory=list)
     p_base: np.ndarray | None = None
     yaw: float | None = None
+    capture_cycle: int | None = None             # the cycle whose capture `frame` is (throughput: an earlier one)
+    rechecks: list = field(default_factory=list)  # RecheckResult.record() of each re-check (throughput)
     plans: dict = field(default_factory=dict)
     executions: dict = field(default_factory=dict)
     truth: tuple | None = None
@@ -205,6 +223,9 @@ class CellRunner:
         self._pointed: set[int] = set()
         self._looked: list[_Look] = []          # second looks of this run (one per part at most)
         self._last_fault = ""
+        self.throughput = config.cycle_mode == "throughput"
+        self._finishing = False                   # throughput: the policy is satisfied, EXIT ends the run
+        self._recheck_failures: list[np.ndarray] = []   # base points (m) of parts whose re-check failed
         self._rest: tuple | None = None           # (s, clock domain) on the camera's clock when the arm last came to rest
         self._camera_suspect = False              # the last fault came from the camera: restart it in FAULT
         self._camera_events_seen = 0
@@ -217,6 +238,8 @@ class CellRunner:
             State.RETURN_HOME: self._return_home, State.FAULT: self._fault,
             State.LOOK_AGAIN: self._look_again, State.CAPTURE_AGAIN: self._capture_again,
             State.CLASSIFY_AGAIN: self._classify_again,
+            State.TRANSIT: self._transit, State.RECHECK: self._recheck, State.RETREAT: self._retreat,
+            State.EXIT: self._exit,
         }
 
     # ------------------------------------------------------------------ the loop
@@ -318,12 +341,18 @@ class CellRunner:
         return "ok"
 
     def _capture(self) -> str:
-        self._cycle.frame = self._grab()
-        self._cycle.T_base_flange = self.dev.arm.flange_pose()
+        c = self._cycle
+        c.frame = self._grab()
+        c.T_base_flange = self.dev.arm.flange_pose()
+        # a new capture: what was decided on the last one (throughput: a re-check failed) no longer holds
+        c.judgements, c.points, c.tried, c.capture_cycle = [], {}, [], c.index
+        c.target = c.target_frame = c.target_T_base_flange = c.p_base = c.yaw = None
+        c.plans = {}
         return "ok"
 
-    def _grab(self) -> RGBDFrame:
-        """A frame with valid depth whose whole exposure began after the arm last came to rest,
+    def _grab(self, need_depth: bool = True) -> RGBDFrame:
+        """A frame with valid depth (any depth: need_depth False, the re-check's colour frame nearer
+        the table than the camera's Min-Z) whose whole exposure began after the arm last came to rest,
         after up to capture_retries tries (CellFault otherwise). A frame exposed earlier (the
         pipeline's queued frame set, exposed while the arm moved) or stamped on a clock the rest
         time cannot be compared with is dropped and recaptured, MAX_STALE_FRAMES times at most."""
@@ -341,7 +370,7 @@ class CellRunner:
                         self._camera_suspect = True
                         raise CellFault(f"{stale} frames in a row not usable for a decision, the last {why}")
                     continue
-                if not np.any(frame.depth > 0):
+                if need_depth and not np.any(frame.depth > 0):
                     raise CameraTimeout("frame has no valid depth at all (lens covered? emitter off?)")
                 return frame
             except CameraTimeout as err:
@@ -391,11 +420,16 @@ class CellRunner:
 
     def _select(self) -> str:
         c = self._cycle
-        c.target = select_target(c.judgements, self.cfg.selection_policy, self.cfg.requested_class, skip=c.tried)
+        if self.throughput and self.policy.repeats:
+            c.target = self._nearest_sure()
+        else:
+            c.target = select_target(c.judgements, self.cfg.selection_policy, self.cfg.requested_class, skip=c.tried)
         if c.target is not None:
             c.tried.append(c.target.index)
             c.target_frame, c.target_T_base_flange = c.frame, c.T_base_flange
             return "ok"
+        if self.throughput and c.capture_cycle != c.index:
+            return "recapture"        # parts of this capture were pointed at (and taken away): look again from home
         look = self._next_look()
         if look is not None:
             c.look = look
@@ -406,6 +440,21 @@ class CellRunner:
                                if d is not None]
         c.outcome = "not_sure" if self.not_sure_final else ("unreachable" if c.skipped else "nothing_to_do")
         return "none_sure"
+
+    def _nearest_sure(self) -> Judgement | None:
+        """Throughput, under a policy that points at every sure part: the sure part of this capture
+        not yet tried that lies nearest the TCP (the same parts in the shortest order; a part
+        without depth under its mask comes last, and BACKPROJECT skips it)."""
+        c = self._cycle
+        sure = [j for j in c.judgements if j.sure and j.index not in c.tried]
+        if not sure:
+            return None
+        tcp = self.dev.model.fk_tcp(self.dev.arm.q())[:2, 3]
+
+        def distance(j: Judgement) -> float:
+            p = self._point(j)
+            return float("inf") if p is None else float(np.linalg.norm(p[:2] - tcp))
+        return min(sure, key=distance)
 
     def _look_again(self) -> str:
         """Plan and check the move to a view centred over the part and back home."""
@@ -475,30 +524,73 @@ class CellRunner:
             return "skip"
         axes = rec.measurement.axes_cam if self.cfg.align_yaw else None
         c.yaw = major_axis_yaw_in_base(axes, T_base_flange @ self.dev.T_flange_cam)
+        failed = sum(np.linalg.norm(p[:2] - c.p_base[:2]) <= SAME_PART_M for p in self._recheck_failures)
+        if failed >= MAX_RECHECK_FAILURES:
+            c.skipped.append({"index": c.target.index, "class": rec.fine_class,
+                              "reason": f"its re-check failed {failed} times where fresh captures saw it: the check "
+                                        "cannot confirm it, so it is not pointed at"})
+            return "skip"
         return "ok"
 
     def _plan(self) -> str:
+        """Plan and check every move to the target and away before the first one starts: stop_and_go
+        from home (hover, drop, home); throughput from where the arm rests (transit to above the
+        target, approach, retreat), the wrist turning the short way from its present yaw."""
         c = self._cycle
         model, f = self.dev.model, self.cfg.speed_fraction
-        T_hover = hover_pose(c.p_base, self.cfg.hover_height_m, model.fk_tcp(self.cfg.home_q), c.yaw)
+        q0 = self.dev.arm.q() if self.throughput else self.cfg.home_q
+        T_hover = hover_pose(c.p_base, self.cfg.hover_height_m, model.fk_tcp(q0), c.yaw)
         try:
-            T_hover = compensate_goal(T_hover, model, self.dev.arm, self.cfg.home_q)
+            T_hover = compensate_goal(T_hover, model, self.dev.arm, q0)
             T_above = T_hover.copy()
             T_above[:3, 3] += (0.0, 0.0, self.cfg.approach_m)
-            to_hover = self.planner.plan(self.cfg.home_q, [PoseGoal(T_above, "above"),
-                                                           LinearGoal(T_hover, "approach")], f)
-            to_drop = self.planner.plan(to_hover.q[-1], [LinearGoal(T_above, "retreat"),
-                                                         JointGoal(self.cfg.drop_q, "drop")], f)
-            to_home = self.planner.plan(to_drop.q[-1], [JointGoal(self.cfg.home_q, "home")], f)
-            for plan in (to_hover, to_drop, to_home):
+            if self.throughput:
+                plans = {"transit": self.planner.plan(q0, [PoseGoal(T_above, "above")], f)}
+                plans["hover"] = self.planner.plan(plans["transit"].q[-1], [LinearGoal(T_hover, "approach")], f)
+                plans["retreat"] = self.planner.plan(plans["hover"].q[-1], [LinearGoal(T_above, "retreat")], f)
+            else:
+                plans = {"hover": self.planner.plan(q0, [PoseGoal(T_above, "above"),
+                                                         LinearGoal(T_hover, "approach")], f)}
+                plans["drop"] = self.planner.plan(plans["hover"].q[-1], [LinearGoal(T_above, "retreat"),
+                                                                          JointGoal(self.cfg.drop_q, "drop")], f)
+                plans["home"] = self.planner.plan(plans["drop"].q[-1], [JointGoal(self.cfg.home_q, "home")], f)
+            for plan in plans.values():
                 self.dev.checker.check(plan)
         except (PlanRejected, Unreachable, ValueError) as err:
             c.skipped.append({"index": c.target.index, "class": c.target.recognition.fine_class,
                               "reason": f"unreachable or unsafe: {err}"})
             self.log(f"cycle {c.index}: {c.target.recognition.fine_class} skipped: {err}")
             return "skip"
-        c.plans = {"hover": to_hover, "drop": to_drop, "home": to_home}
+        c.plans = plans
+        return "transit" if self.throughput else "ok"
+
+    def _transit(self) -> str:
+        """Throughput: move to above the target (the first of PLAN's checked moves)."""
+        self._cycle.executions["transit"] = self._execute(self._cycle.plans["transit"])
         return "ok"
+
+    def _recheck(self) -> str:
+        """Throughput: at rest above the target, a fresh frame compared with the capture around the
+        target (cell/recheck.py); a target that is not where the capture saw it sends the cell back
+        to capture and classify again."""
+        c = self._cycle
+        frame = self._grab(need_depth=False)
+        if c.target_frame is c.frame:
+            neighbours = [j for j in c.judgements if j.index != c.target.index]
+        else:                                 # pointed at from its second view
+            neighbours = [j for n, j in enumerate(c.look.judgements) if n != c.look.matched]
+        others = np.zeros_like(c.target.recognition.mask)
+        for j in neighbours:
+            others |= j.recognition.mask
+        T_base_cam0 = c.target_T_base_flange @ self.dev.T_flange_cam
+        result: RecheckResult = recheck(recheck_sample(c.target_frame, c.target.recognition.mask, others, T_base_cam0),
+                                        frame, self.dev.arm.flange_pose() @ self.dev.T_flange_cam)
+        c.rechecks.append({"target": c.target.index, **result.record()})
+        if result.unchanged:
+            return "ok"
+        self._recheck_failures.append(c.p_base.copy())
+        self.log(f"cycle {c.index}: {c.target.recognition.fine_class} not pointed at: {result.why}; capturing again")
+        return "changed"
 
     def _hover(self) -> str:
         c = self._cycle
@@ -508,15 +600,30 @@ class CellRunner:
             if c.truth is not None:
                 tcp = self.dev.truth.true_tcp()[:3, 3]
                 c.pointing_error_mm = float(1000 * np.linalg.norm(tcp[:2] - c.truth[2][:2]))
-        return "ok"
+        return "retreat" if self.throughput else "ok"
 
-    def _drop(self) -> str:
-        self._cycle.executions["drop"] = self._execute(self._cycle.plans["drop"])
-        return "ok"
-
-    def _return_home(self) -> str:
+    def _retreat(self) -> str:
+        """Throughput: back up to above the pointed part; its cycle ends, the next part of the same
+        capture follows (SELECT), or EXIT when the policy is satisfied."""
         c = self._cycle
-        c.executions["home"] = self._execute(c.plans["home"])
+        c.executions["retreat"] = self._execute(c.plans["retreat"])
+        return self._pointed_at()
+
+    def _exit(self) -> str:
+        """Throughput: one checked move home (the capture and exit pose), to capture again or end."""
+        c = self._cycle
+        report = self._move_joint(self.cfg.home_q, "exit", self.cfg.speed_fraction)
+        if report is not None:
+            c.executions["exit"] = report
+        if self._finishing:
+            c.outcome, c.ended = "exit", True
+            return "finished"
+        return "ok"
+
+    def _pointed_at(self) -> str:
+        """Score the pointing just ended (simulation: identified / wrong, and the operator takes the
+        part away), end the part's cycle; "finished" when the policy is satisfied."""
+        c = self._cycle
         c.outcome = "pointed"
         if self.dev.truth is not None and c.truth is not None:
             c.outcome = "identified" if c.truth[1] == c.target.recognition.fine_class else "wrong"
@@ -524,8 +631,17 @@ class CellRunner:
             self.dev.truth.take_away(c.truth[0])
         c.ended = True
         if not self.policy.repeats or c.index >= self.max_cycles:
+            self._finishing = True
             return "finished"
         return "ok"
+
+    def _drop(self) -> str:
+        self._cycle.executions["drop"] = self._execute(self._cycle.plans["drop"])
+        return "ok"
+
+    def _return_home(self) -> str:
+        self._cycle.executions["home"] = self._execute(self._cycle.plans["home"])
+        return self._pointed_at()
 
     def _fault(self) -> str:
         c = self._cycle
@@ -698,9 +814,7 @@ class CellRunner:
                                        role=LOOKED_AT)
         executions = list(c.executions.values()) + [e for k in c.looks for e in k.executions.values()]
         motion_s = sum(e.duration_s for e in executions)
-        compute_s = sum(s["t_wall_s"] for s in c.states if s["state"] in ("CAPTURE", "CLASSIFY", "SELECT",
-                                                                             "BACKPROJECT", "PLAN", "LOOK_AGAIN",
-                                                                             "CLASSIFY_AGAIN"))
+        compute_s = sum(s["t_wall_s"] for s in c.states if State(s["state"]) in COMPUTING)
         record = {
             "cycle": c.index, "outcome": c.outcome, "states": c.states,
             "recognitions": [dict(j.recognition.to_dict(), sure=j.sure, why_not=j.why_not, posterior=j.posterior)
@@ -708,6 +822,7 @@ class CellRunner:
             "target_class": c.target.recognition.fine_class if c.target else None,
             "target_point_base_m": None if c.p_base is None else c.p_base.tolist(),
             "skipped": c.skipped,
+            "capture_cycle": c.capture_cycle, "rechecks": c.rechecks,
             "second_look": any(k.status in ("resolved", "not_sure") for k in c.looks),
             "second_looks": [k.record() for k in c.looks],
             "plan_duration_s": {k: p.duration for k, p in c.plans.items()},
@@ -726,6 +841,11 @@ class CellRunner:
                      + (f" (true {record['true_class']}, {c.pointing_error_mm:.2f} mm)" if c.truth else "")
                      + (" after a second look" if any(k.status == "resolved" for k in c.looks) else ""))
         self._cycle = _Cycle(c.index + 1)
+        if self.throughput and c.outcome in ("identified", "wrong", "pointed"):
+            # the next part comes from the same capture (what was tried there stays tried)
+            n = self._cycle
+            n.frame, n.T_base_flange, n.capture_cycle = c.frame, c.T_base_flange, c.capture_cycle
+            n.judgements, n.points, n.tried = c.judgements, c.points, c.tried
 
     def _camera_events(self) -> list[dict]:
         return list(getattr(self.dev.camera, "events", []))
@@ -742,6 +862,7 @@ class CellRunner:
         errors = [c["pointing_error_mm"] for c in pointed if c["pointing_error_mm"] is not None]
         times = [c["cycle_time_s"] for c in pointed]
         looks = [k for c in cycles for k in c.get("second_looks", [])]
+        run_time = float(sum(c["cycle_time_s"] for c in cycles))
         return {
             **self.identity,
             **self._part_counts(cycles),
@@ -755,6 +876,8 @@ class CellRunner:
             "limit_violations": self.limit_violations,
             "limit_violations_by_kind": dict(self.violations_by_kind),
             "cycle_time_s_median": float(np.median(times)) if times else None,
+            # every cycle's time (the empty last capture's, the final EXIT's included) over the parts pointed at
+            "run_time_s": run_time, "parts_per_hour": 3600.0 * len(pointed) / run_time if run_time > 0 else None,
             "faults": self.faults,
             "camera_events": self._camera_events(),
             "camera_reconnects": sum(e["event"] == "reconnected" for e in self._camera_events()),
@@ -797,6 +920,6 @@ def state_times(cycles: list[dict]) -> dict[str, list[float]]:
     out: dict[str, list[float]] = {}
     for c in cycles:
         for s in c["states"]:
-            moving = s["state"] in ("HOME", "HOVER", "DROP", "RETURN_HOME", "CAPTURE_AGAIN")
+            moving = State(s["state"]) in MOVING
             out.setdefault(s["state"], []).append(s["t_sim_s"] if moving else s["t_wall_s"])
     return out
