@@ -127,3 +127,21 @@ class Arm(Protocol):
     def unlock_protective_stop(self) -> None:
         """Clear a protective stop once the cause is removed (operator action on hardware)."""
         ...
+
+
+@runtime_checkable
+class PausableArm(Arm, Protocol):
+    """An arm an operator can pause from another thread (the browser console): both drivers.
+    These three only set flags the streaming loop reads; none touches the controller or physics."""
+
+    def pause(self) -> None:
+        """A streaming plan slows to rest along its path (within the joint limits) and holds."""
+        ...
+
+    def resume(self) -> None:
+        """The held plan's clock ramps back up from where it stopped; the motion completes."""
+        ...
+
+    def request_stop(self) -> None:
+        """A streaming plan slows to rest and `execute` raises ArmFault; no effect otherwise."""
+        ...

@@ -17,7 +17,10 @@ dt x the controller's combined speed scaling each period (rate-limited). ur-rtde
 returns False, without raising, whenever the program is not playing (pausing, paused, stopped):
 a refused setpoint or a runtime state other than playing freezes the plan clock at once; after a
 resume the plan is re-anchored at the planned sample nearest the measured joints and its speed
-ramps up from zero; a program that stopped is a `ProgramStopped` fault. No setpoint is ever sent
+ramps up from zero; a program that stopped is a `ProgramStopped` fault. The operator's pause from
+this computer (`pause()`, any thread: the browser console) ramps the plan's speed to zero as a
+stop does and holds the last setpoint (servoJ each period, so the watchdog stays fed) until
+`resume()` ramps it back up from there; the deadline waits for it. No setpoint is ever sent
 more than `MAX_SETPOINT_GAP_RAD` from the measured joints (`getActualQ`).
 
 TCP: a (re)uploaded control script starts with the installation's default TCP, so `setTcp` runs
@@ -304,6 +307,7 @@ class UrRtdeArm:
         self._moving = False
         self._freedrive = False
         self._stop_requested = threading.Event()
+        self._pause_requested = threading.Event()   # the operator's pause (pause() / resume(), any thread)
 
     # -- connection ------------------------------------------------------------------------
     def _call(self, fn: Callable, *args: Any, what: str, timeout_s: float | None = None,
@@ -642,6 +646,8 @@ class UrRtdeArm:
                     raise ExecutionTimeout(f"servoJ streaming made no progress for {self.call_timeout_s:.3g} s "
                                            f"{stream.where} (stuck in {stream.in_call or 'no ur-rtde call'}; our "
                                            "deadline); the controller may be unreachable")
+                if self._pause_requested.is_set():     # the operator holds it: the plan's rest waits
+                    deadline = max(deadline, now + plan.duration + self.max_pause_s + 5.0)
                 if now > deadline:
                     self._abandon(stream, thread)
                     raise ExecutionTimeout(f"plan of {plan.duration:.2f} s not finished after "
@@ -718,6 +724,24 @@ class UrRtdeArm:
             return
         if self._control is not None:
             self._call(self._control.stopJ, what="stopJ", a=2.0, asynchronous=False)
+
+    def request_stop(self) -> None:
+        """From any thread: a streaming execute() ramps its speed to zero and ends (ArmFault, at
+        rest); nothing happens when no plan streams (no ur-rtde call from here: not thread-safe)."""
+        if self._moving:
+            self._stop_requested.set()
+
+    def pause(self) -> None:
+        """Hold: a streaming execute() ramps its speed to zero along the path and holds the setpoint."""
+        self._pause_requested.set()
+
+    def resume(self) -> None:
+        """Release a pause: the stream's speed ramps back up from where it held."""
+        self._pause_requested.clear()
+
+    @property
+    def paused(self) -> bool:
+        return self._pause_requested.is_set()
 
     def set_freedrive(self, enabled: bool) -> None:
         """Freedrive (the arm moved by hand, for manual calibration) on or off, with ur-rtde's
@@ -1003,7 +1027,8 @@ class _Stream:
                 tau, q_prev = self._reanchor(tau, q_meas)
                 scaling, frozen_since = 0.0, None
             stopping = arm._stop_requested.is_set()
-            target = 0.0 if stopping else float(np.clip(r.getSpeedScalingCombined(), 0.0, 1.0))
+            held = stopping or arm._pause_requested.is_set()
+            target = 0.0 if held else float(np.clip(r.getSpeedScalingCombined(), 0.0, 1.0))
             scaling = min(target, scaling + step) if target > scaling else max(target, scaling - step)
             if stopping and scaling == 0.0:
                 raise ArmFault(f"execution stopped on request {self.where}")

@@ -8,6 +8,11 @@ Faults can be injected for tests (`inject_*`): a protective stop at plan time t,
 disconnection at t, a frozen joint from t, an overspeeding joint drive from t. A protective stop
 decelerates the arm to rest at the joint acceleration limit and latches: nothing moves until
 `unlock_protective_stop()`.
+Pause (the operator's, from another thread: `pause()` / `resume()`) and a stop asked for from
+another thread while a plan streams (`request_stop()`) slow the plan's clock to zero, at a rate that keeps
+every joint's commanded acceleration within PAUSE_ACCEL_FRACTION of its limit, along the planned
+path (no setpoint jump); a pause then holds the last setpoint (the servos keep holding) until
+`resume()` ramps the clock back to full speed from there, and a stop raises ArmFault at rest.
 The streamed setpoints are validated against joint position/velocity limits sample by sample
 (the last line of defence after the planner's checks): the arm never receives a setpoint
 outside its limits. Every report (and every ArmError of `execute`) carries the joints measured
@@ -16,6 +21,7 @@ up to the end of the settling, or up to the fault: the braking after a fault is 
 """
 from __future__ import annotations
 
+import threading
 import time
 from dataclasses import dataclass
 from typing import Callable
@@ -31,6 +37,8 @@ from sim.world import PHYSICS_DT, SimWorld
 
 FOLLOWING_ERROR_LIMIT_RAD = 0.05     # a joint this far behind its setpoint is a fault (UR: "position deviates")
 START_TOLERANCE_RAD = 2e-3           # a plan must start where the arm is
+PAUSE_ACCEL_FRACTION = 0.8           # a pause's slow-down keeps each joint under this x its acceleration limit
+PAUSE_RAMP_S = (0.2, 2.0)            # ... taking at least / at most this long to reach zero (or full) speed (s)
 
 
 @dataclass
@@ -79,6 +87,22 @@ class SimArm:
         self._t_sim0 = 0.0                       # simulation time (s) at the executed plan's start
         self._measured_t: list[float] = []       # the executed plan's measured samples (s, rad)
         self._measured_q: list[np.ndarray] = []
+        self._pause = threading.Event()          # the operator's pause (set from any thread)
+        self._stop_request = threading.Event()   # a stop asked for from another thread while streaming
+        self._streaming = False
+
+    # --- operator pause (thread-safe) ----------------------------------------------------------
+    def pause(self) -> None:
+        """Hold: a streaming plan slows to rest along its path and holds; no plan starts meanwhile."""
+        self._pause.set()
+
+    def resume(self) -> None:
+        """Release a pause: the plan's clock ramps back up from where it stopped."""
+        self._pause.clear()
+
+    @property
+    def paused(self) -> bool:
+        return self._pause.is_set()
 
     # --- fault injection (tests) -------------------------------------------------------------
     def inject_protective_stop(self, at_plan_time_s: float) -> None:
@@ -141,6 +165,12 @@ class SimArm:
         """T_base_tcp at q (6,) rad with the robot's own calibrated kinematics (getForwardKinematics)."""
         return self._own_kinematics.fk_tcp(np.asarray(q, dtype=float))
 
+    def request_stop(self) -> None:
+        """From any thread: a streaming plan slows along its path to rest and `execute` raises
+        ArmFault; nothing happens when no plan streams (the physics is not touched here)."""
+        if self._streaming:
+            self._stop_request.set()
+
     def stop(self) -> None:
         """Controlled stop: decelerate to rest at the joint acceleration limit."""
         if self._connected:
@@ -177,11 +207,15 @@ class SimArm:
         self._state = ArmState.MOVING
         self._t_sim0 = self.world.data.time
         self._measured_t, self._measured_q = [0.0], [self.world.arm_q()]
+        self._stop_request.clear()
+        self._streaming = True
         try:
             max_error = self._stream(plan)
         except ArmError as err:
             err.measured = self._measured()
             raise
+        finally:
+            self._streaming = False
         # let the servos settle on the final setpoint (zero velocity) for a few periods
         self.world.command_arm(plan.q[-1], np.zeros(6), np.zeros(6))
         for _ in range(10):
@@ -201,8 +235,20 @@ class SimArm:
         wall0 = time.perf_counter()
         t_sim0 = self._t_sim0
         lead = np.zeros(6)              # an overspeeding drive's reference ahead of the plan (rad)
-        for k in range(len(plan)):
-            t = plan.t[k]
+        clock = _PlanClock(plan, self.spec.qdd_max)
+        n = 0                           # control periods streamed
+        while True:
+            holding = self._pause.is_set() or self._stop_request.is_set()
+            if not clock.advance(slow_down=holding):
+                break                   # the plan's last sample was streamed
+            if holding and clock.at_rest:
+                if self._stop_request.is_set():
+                    self._stop_request.clear()
+                    raise ArmFault(f"execution stopped on request at plan time {clock.tau:.3f} s; the arm is at rest")
+                if not self.realtime:   # a held arm in lock-step: do not spin the physics faster than the wall
+                    time.sleep(self.control_period_s)
+            k, t = clock.k, clock.tau
+            q_ref, qd_ref, qdd_ref = clock.reference()
             if faults.disconnect_at is not None and t >= faults.disconnect_at:
                 faults.disconnect_at = None
                 self._decelerate()
@@ -223,7 +269,7 @@ class SimArm:
             if faults.overspeed_joint is not None and t >= faults.overspeed_from:
                 gain[faults.overspeed_joint] = faults.overspeed_scale
                 lead += (gain - 1.0) * (plan.q[k] - plan.q[max(k - 1, 0)])
-            self.world.command_arm(plan.q[k] + lead, gain * plan.qd[k], gain * plan.qdd[k])
+            self.world.command_arm(q_ref + lead, gain * qd_ref, gain * qdd_ref)
             self.world.step(self._substeps)
             if frozen is not None:      # the seized joint did not move, whatever its servo did
                 self.world.data.qpos[self.world.arm_qpos_adr[frozen]] = held
@@ -231,7 +277,7 @@ class SimArm:
                 mujoco.mj_forward(self.world.model, self.world.data)
             self._record()
             # the servo lands on the next sample's setpoint one period later
-            ref = plan.q[min(k + 1, len(plan) - 1)]
+            ref = clock.next_q()
             err = float(np.abs(self.world.arm_q() - ref).max())
             max_error = max(max_error, err)
             if err > FOLLOWING_ERROR_LIMIT_RAD:
@@ -246,8 +292,9 @@ class SimArm:
                 self._state = ArmState.PROTECTIVE_STOP
                 self._fault_text = f"collision of {contact} at plan time {t:.3f} s"
                 raise ProtectiveStop(f"collision detected ({contact}) at plan time {t:.3f} s; the arm stopped")
-            if self.observer is not None and k % self.observe_every == 0:
+            if self.observer is not None and n % self.observe_every == 0:
                 self.observer(self.world.data.time)
+            n += 1
             if self.realtime:
                 lag = (self.world.data.time - t_sim0) - (time.perf_counter() - wall0)
                 if lag > 0:
@@ -312,3 +359,75 @@ class SimArm:
                 if m.geom_contype[g_arm] == 2 and m.geom_contype[g_other] != 2:
                     return f"{m.geom(g_arm).name} with {m.geom(g_other).name}"
         return ""
+
+
+class _PlanClock:
+    """The plan time a SimArm streams at (s): full speed, one sample per control period, until
+    asked to slow down; then its speed ramps to zero (a held setpoint) at a rate that keeps every
+    joint's commanded acceleration (qdd s^2 + qd ds/dt) under PAUSE_ACCEL_FRACTION x `qdd_max`
+    (rad/s^2), and back up the same way. Position in samples `x` (float; integral at full speed,
+    so an unpaused plan streams exactly its samples)."""
+
+    def __init__(self, plan: Plan, qdd_max: np.ndarray):
+        self.plan = plan
+        self.qdd_max = np.asarray(qdd_max, dtype=float)
+        self.x = -1.0          # before the first sample
+        self.speed = 1.0       # plan seconds per second, 0..1
+        self.rate = 0.0        # d speed / dt (1/s) of the last period
+
+    @property
+    def k(self) -> int:
+        return min(len(self.plan) - 1, int(np.floor(self.x + 1e-9)))
+
+    @property
+    def tau(self) -> float:
+        return max(self.x, 0.0) * self.plan.dt
+
+    @property
+    def at_rest(self) -> bool:
+        return self.speed == 0.0
+
+    def advance(self, slow_down: bool) -> bool:
+        """One control period; False once the plan's last sample has been streamed."""
+        if self.x >= len(self.plan) - 1:
+            return False
+        if self.x < 0.0:       # the first sample (the start, at rest)
+            self.x = 0.0
+            return True
+        target = 0.0 if slow_down else 1.0
+        if self.speed != target:
+            _, qd, qdd = self._sample()
+            headroom = PAUSE_ACCEL_FRACTION * self.qdd_max - np.abs(qdd) * self.speed ** 2
+            moving = np.abs(qd) > 1e-9
+            rate = float(np.min(headroom[moving] / np.abs(qd[moving]))) if moving.any() else 1.0 / PAUSE_RAMP_S[0]
+            rate = float(np.clip(rate, 1.0 / PAUSE_RAMP_S[1], 1.0 / PAUSE_RAMP_S[0]))
+            step = rate * self.plan.dt
+            new = max(target, self.speed - step) if target < self.speed else min(target, self.speed + step)
+            self.rate = (new - self.speed) / self.plan.dt
+            self.speed = new
+        else:
+            self.rate = 0.0
+        self.x = min(self.x + self.speed, len(self.plan) - 1.0)
+        return True
+
+    def _sample(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """q, qd, qdd of the plan at x, linear between samples (rad, rad/s, rad/s^2)."""
+        p, k = self.plan, self.k
+        w = self.x - k
+        if w <= 1e-12 or k >= len(p) - 1:
+            return p.q[k], p.qd[k], p.qdd[k]
+        return ((1 - w) * p.q[k] + w * p.q[k + 1], (1 - w) * p.qd[k] + w * p.qd[k + 1],
+                (1 - w) * p.qdd[k] + w * p.qdd[k + 1])
+
+    def reference(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The servo setpoint now: q (rad), qd x speed (rad/s), qdd x speed^2 + qd x rate (rad/s^2)."""
+        q, qd, qdd = self._sample()
+        return q, qd * self.speed, qdd * self.speed ** 2 + qd * self.rate
+
+    def next_q(self) -> np.ndarray:
+        """The setpoint one period ahead at the present speed (the servo lands on it one period later)."""
+        x = min(self.x + self.speed, len(self.plan) - 1.0)
+        k = min(len(self.plan) - 1, int(np.floor(x + 1e-9)))
+        w = x - k
+        p = self.plan
+        return p.q[k] if w <= 1e-12 or k >= len(p) - 1 else (1 - w) * p.q[k] + w * p.q[k + 1]
