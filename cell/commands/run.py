@@ -5,6 +5,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from cell.console.options import add_console_options, check_console_options
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -16,7 +18,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "robot and safety mode, no other program running, payload, the pendant's TCP), the camera "
                     "(a D455, its serial) and that the calibration was made on this robot with this camera; then "
                     "the arm moves slowly to home once you confirm. Faults stop the arm and wait for you to "
-                    "confirm before it returns home slowly.")
+                    "confirm before it returns home slowly (with --console: 'Recovery done' on the page).")
     p.add_argument("--config", type=Path, required=True, help="cell TOML (caliper-cell config --example)")
     p.add_argument("--runs-dir", type=Path, default=Path("runs"), help="where run directories go (default runs/)")
     p.add_argument("--max-cycles", type=int, default=50, help="stop after this many cycles (default 50)")
@@ -24,6 +26,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--yes", action="store_true",
                    help="answer yes to the preflight's questions (stop another program running on the robot; "
                         "make the first, slow move to home), for scripts; every check still runs")
+    add_console_options(p)
     p.set_defaults(func=run)
 
 
@@ -49,6 +52,9 @@ def run(args: argparse.Namespace) -> int:
     from perception.realsense import CameraError, RealSenseCamera
 
     confirm = terminal_confirm(args.yes, operator_confirm)
+    if check_console_options(args):
+        print(f"caliper-cell run: {check_console_options(args)}", file=sys.stderr)
+        return 2
     try:
         config = load_config(args.config, require=HARDWARE_SECTIONS)
         if not config.calibration_file:
@@ -89,12 +95,33 @@ def run(args: argparse.Namespace) -> int:
         arm.close()
         camera.stop()
         return 2
+    console = None
+    if args.console:
+        from cell.console.server import Console, ConsoleStartError
+
+        try:
+            console = Console(recognizer=recognizer, host=args.console_host, port=args.port,
+                              info={"command": "run", "arm": config.robot_model}).start()
+        except ConsoleStartError as err:
+            print(f"caliper-cell run: {err}", file=sys.stderr)
+            arm.close()
+            camera.stop()
+            return 2
+        print(console.banner())
+    # with a console, its "recovery done" (or stop) answers a fault instead of the terminal
     devices = CellDevices(arm=arm, camera=camera, recognizer=recognizer, T_flange_cam=calibration.T_flange_cam,
                           model=model, checker=checker,
-                          confirm=operator_confirm, truth=None, simulated=False)
+                          confirm=console.controls.confirm_recovery if console else operator_confirm,
+                          truth=None, simulated=False)
     runner = CellRunner(devices, config, RunRecorder(new_run_dir(args.runs_dir, "run")), max_cycles=args.max_cycles,
                         identity=identity.to_dict())
-    summary = runner.run()
+    if console is not None:
+        console.attach(runner)
+    try:
+        summary = runner.run()
+    finally:
+        if console is not None:
+            console.close()
     print(runner.table())
     print(f"run directory: {summary['run_dir']}")
     write_report(args.report, summary)

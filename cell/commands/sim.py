@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cell.console.options import add_console_options, check_console_options
 from cell.policies import class_policy_names, policies_help, policy_names, selection_policy
 from motion.executed import KINDS
 
@@ -66,6 +67,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="drive the arm with the real driver (UrRtdeArm, ur-rtde client) through the loopback UR "
                         "controller (started on 127.0.0.1 for the run, with the scene robot's factory calibration) "
                         "instead of the in-process simulated arm; the camera follows the controller's joints")
+    add_console_options(p)
     p.set_defaults(func=run)
 
 
@@ -117,6 +119,8 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError("--record follows the in-process simulated arm; it cannot be combined with "
                               "--through-rtde (the arm then moves in the controller process)")
         scenes = scene_plan(args.parts, args.seed, args.paper_scenes, args.tier_image)
+        if check_console_options(args):
+            raise ConfigError(check_console_options(args))
     except (ConfigError, ArtifactError, SceneError, ValueError) as err:
         print(f"caliper-cell sim: {err}", file=sys.stderr)
         return 2
@@ -131,8 +135,18 @@ def run(args: argparse.Namespace) -> int:
         print(f"recording {args.record}: rendering the scene camera every 1/{video.fps:g} s of simulated motion makes "
               f"the run about {RECORD_SLOWDOWN}x slower (a progress line follows each scene)")
     summaries = []
-    controller = None
+    controller = console = None
     try:
+        if args.console:
+            from cell.console.server import Console, ConsoleStartError
+
+            try:
+                console = Console(recognizer=recognizer, host=args.console_host, port=args.port,
+                                  info={"command": "sim", "arm": config.robot_model}).start()
+            except ConsoleStartError as err:
+                print(f"caliper-cell sim: {err}", file=sys.stderr)
+                return 2
+            print(console.banner())
         if args.through_rtde:
             from cell.rtde_cell import launch_cell_controller
             from sim.ur_controller import ControllerStartError
@@ -159,6 +173,8 @@ def run(args: argparse.Namespace) -> int:
                 devices, arm, _ = sim_devices(scene, config, recognizer, calibration.T_flange_cam,
                                               seed=device_seed(seed))
             runner = CellRunner(devices, config, RunRecorder(run_dir, scene=k + 1), identity=identity.to_dict())
+            if console is not None:
+                show_on_console(console, runner, scene, arm, args.through_rtde)
             if video is not None:
                 video.attach(scene.world, runner, arm)
             rebuild = reproduce_commands(classes, seed, args.config, args.drop, args.touching)[0]
@@ -170,6 +186,8 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if video is not None:
             video.close()
+        if console is not None:
+            console.close()
         if controller is not None:
             controller.stop()
     extra = {"arm": "UrRtdeArm via the loopback controller"} if args.through_rtde else {}
@@ -183,6 +201,23 @@ def run(args: argparse.Namespace) -> int:
     if args.report is not None:
         print(f"report: {args.report}")
     return 0 if summary["final_state"] == "DONE" else 1
+
+
+def show_on_console(console, runner, scene, arm, through_rtde: bool) -> None:
+    """Steer `runner` from `console` and show the scene's live wrist camera there. The in-process
+    simulated arm then moves in real time (a pause is something to see) and is paused through its
+    flags; through the loopback controller the arm is the real driver's and the wrist view follows
+    the joints the captures place it at."""
+    from cell.console.live import SimLiveView
+
+    if console.live is not None:
+        console.live.stop()
+    if not through_rtde:
+        arm.realtime = True
+    console.hub.truth = runner.dev.truth
+    console.attach(runner)
+    console.show_live(SimLiveView(scene.world, console.hub,
+                                  caption=console.hub.caption))
 
 
 def scene_header(k: int, n: int, classes, seed, args: argparse.Namespace) -> str:
