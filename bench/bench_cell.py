@@ -1,62 +1,232 @@
-"""Cell dry-run benchmark: cycle time per part at speed fractions 0.25 / 0.5 / 1.0 (simulated
-time), split into perception, planning and motion, and the wall-clock real-time factor.
+"""Cell dry-run benchmark: parts per hour of the stop-and-go cycle against the throughput cycle
+(`[cycle] mode`), at speed fractions 0.5 and 1.0, over seeded scenes, with each state's share of
+the time, the accuracy of the same runs, the real-time factor, and what `--record` costs.
 
-Run: python bench/bench_cell.py [--scene 0] [--inventory DIR] [--calibration FILE]
-Uses the shipped inventory and calibration unless given; each speed runs the same seeded
-scene, so the rows differ only by speed. Medians over the scene's pointed parts.
+Run: python bench/bench_cell.py [--seeds tune|report] [--n-seeds N] [--through-rtde] [--record-cost]
+The scenes: paper part set (S mod 3) + 1 settled with seed S (`caliper-cell sim --seed S`) for
+every S of bench/seeds.py's TUNE_DEPLOY (tune) or THROUGHPUT_DEPLOY (report) seeds. Every mode
+and speed runs the same scenes, so the rows differ only by the cycle and the speed.
+
+A run's time is the sum of its cycles' times: the arm's motion in simulated time (the executed
+plans' durations) plus the wall time of the computing states (capture, which in the simulation
+is a MuJoCo render, classification, selection, back-projection, planning, re-check), so it
+depends on this machine's load; s/part is that time over the parts pointed at, parts/h its
+inverse, and the median is over the parts' own cycle records (a throughput cycle record also
+carries the move home and the capture that preceded it). RTF = the run's time / the wall time it
+took. --through-rtde adds the throughput cycle at each speed driven through the real ur-rtde
+driver and the loopback controller (its own process, real time). --record-cost runs the first
+scene once more with and once without `caliper-cell sim --record`'s SceneRecorder attached.
 """
 from __future__ import annotations
 
 import argparse
+import json
+import sys
+import tempfile
 import time
-from dataclasses import replace
+from dataclasses import dataclass, field, replace
+from pathlib import Path
 
 import numpy as np
 
 from cell.artifacts import load_cell_calibration, load_recognizer
-from cell.config import CellConfig
+from cell.config import CYCLE_MODES, CellConfig
 from cell.cycle import CellRunner
 from cell.records import RunRecorder, new_run_dir
 from cell.sim_cell import build_sim_scene, sim_devices
+from cell.states import MOVING, State
 from sim.d455 import d455_intrinsics
-from sim.scenes import PAPER_SCENE_SEEDS, PAPER_SCENES
+from sim.scenes import PAPER_SCENES
 
-PERCEPTION = ("CAPTURE", "CLASSIFY", "SELECT", "BACKPROJECT")
-MOVING = ("HOVER", "DROP", "RETURN_HOME")
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from seeds import THROUGHPUT_DEPLOY_SEEDS, TUNE_DEPLOY_SEEDS  # noqa: E402
+
+SPEEDS = (0.5, 1.0)
+POINTED = ("identified", "wrong", "pointed")
+
+
+@dataclass
+class Row:
+    """One mode at one speed over every scene: counts, times (s) and per-state totals (s)."""
+
+    mode: str
+    speed: float
+    arm: str = "SimArm"
+    parts_total: int = 0
+    identified: int = 0
+    wrong: int = 0
+    not_sure: int = 0
+    missed: int = 0
+    limit_violations: int = 0
+    faults: int = 0
+    run_time_s: float = 0.0
+    wall_s: float = 0.0
+    errors_mm: list = field(default_factory=list)
+    part_times_s: list = field(default_factory=list)
+    state_s: dict = field(default_factory=dict)
+
+    def add(self, summary: dict, cycles: list[dict], wall_s: float) -> None:
+        for key in ("parts_total", "identified", "wrong", "not_sure", "missed", "limit_violations"):
+            setattr(self, key, getattr(self, key) + (summary[key] or 0))
+        self.faults += len(summary["faults"])
+        self.run_time_s += summary["run_time_s"]
+        self.wall_s += wall_s
+        self.errors_mm += summary["_pointing_errors_mm"]
+        self.part_times_s += [c["cycle_time_s"] for c in cycles if c["outcome"] in POINTED]
+        in_process = self.arm == "SimArm"    # else the loopback controller moves the arm, in real time
+        for c in cycles:
+            for s in c["states"]:
+                t = s["t_sim_s"] if in_process and State(s["state"]) in MOVING else s["t_wall_s"]
+                self.state_s[s["state"]] = self.state_s.get(s["state"], 0.0) + t
+
+    @property
+    def pointed(self) -> int:
+        return self.identified + self.wrong
+
+    @property
+    def s_per_part(self) -> float:
+        return self.run_time_s / self.pointed if self.pointed else float("nan")
+
+    def to_dict(self) -> dict:
+        total = sum(self.state_s.values()) or 1.0
+        return {
+            "mode": self.mode, "speed": self.speed, "arm": self.arm, "parts_total": self.parts_total,
+            "identified": self.identified, "wrong": self.wrong, "not_sure": self.not_sure, "missed": self.missed,
+            "identified_pct": 100.0 * self.identified / self.parts_total if self.parts_total else None,
+            "pointing_error_mm_max": max(self.errors_mm, default=None),
+            "pointing_error_mm_median": float(np.median(self.errors_mm)) if self.errors_mm else None,
+            "limit_violations": self.limit_violations, "faults": self.faults,
+            "s_per_part": self.s_per_part, "parts_per_hour": 3600.0 / self.s_per_part if self.pointed else None,
+            "cycle_s_median": float(np.median(self.part_times_s)) if self.part_times_s else None,
+            "run_time_s": self.run_time_s, "wall_s": self.wall_s, "rtf": self.run_time_s / self.wall_s,
+            "state_share": {k: v / total for k, v in sorted(self.state_s.items(), key=lambda kv: -kv[1])},
+        }
+
+
+def scenes(seed_set: str, n: int | None) -> list[tuple[tuple[str, ...], int]]:
+    seeds = {"tune": TUNE_DEPLOY_SEEDS, "report": THROUGHPUT_DEPLOY_SEEDS}[seed_set]
+    seeds = seeds[:n] if n else seeds
+    return [(tuple(PAPER_SCENES[s % len(PAPER_SCENES)]), s) for s in seeds]
+
+
+def run_one(cfg: CellConfig, classes, seed: int, recognizer, T_flange_cam, work: Path, rtde: bool = False,
+            video_path: Path | None = None) -> tuple[dict, list[dict], float, int]:
+    """One scene: (summary, cycle records, wall s, video frames)."""
+    scene = build_sim_scene(classes, seed, cfg)
+    try:
+        if rtde:
+            from cell.rtde_cell import rtde_devices
+
+            devices, arm, _ = rtde_devices(scene, cfg, recognizer, T_flange_cam, seed=seed)
+        else:
+            devices, arm, _ = sim_devices(scene, cfg, recognizer, T_flange_cam, seed=seed)
+        runner = CellRunner(devices, cfg, RunRecorder(new_run_dir(work, f"{cfg.cycle_mode}-{cfg.speed_fraction}")),
+                            log=lambda _m: None)
+        video = None
+        if video_path is not None:
+            from cell.video import SceneRecorder
+
+            video = SceneRecorder(video_path)
+            video.attach(scene.world, runner, arm)
+        wall0 = time.perf_counter()
+        try:
+            summary = runner.run()
+        finally:
+            if video is not None:
+                video.close()
+        return summary, runner.rec.cycles, time.perf_counter() - wall0, video.frames if video else 0
+    finally:
+        scene.world.close()
+
+
+def table(rows: list[dict]) -> str:
+    head = (f"| {'cycle':<11} | {'arm':<9} | speed | s/part | median s | parts/h | identified | wrong | not sure | "
+            f"missed | err max mm | violations | faults | RTF |")
+    lines = [head, "|" + "|".join("-" * (len(c)) for c in head.split("|")[1:-1]) + "|"]
+    for r in rows:
+        lines.append(f"| {r['mode']:<11} | {r['arm']:<9} | {r['speed']:>5.2f} | {r['s_per_part']:>6.2f} | "
+                     f"{r['cycle_s_median']:>8.2f} | {r['parts_per_hour']:>7.0f} | "
+                     f"{r['identified']:>4d}/{r['parts_total']:<3d} {r['identified_pct']:>3.0f}% | {r['wrong']:>5d} | "
+                     f"{r['not_sure']:>8d} | {r['missed']:>6d} | {r['pointing_error_mm_max']:>10.2f} | "
+                     f"{r['limit_violations']:>10d} | {r['faults']:>6d} | {r['rtf']:>3.1f} |")
+    return "\n".join(lines)
+
+
+def shares(rows: list[dict]) -> str:
+    states = [s.value for s in State if any(s.value in r["state_share"] for r in rows)]
+    states = [s for s in states if max(r["state_share"].get(s, 0.0) for r in rows) >= 0.005]
+    head = "| cycle | arm | speed | " + " | ".join(states) + " |"
+    lines = [head, "|" + "|".join("---" for _ in range(3 + len(states))) + "|"]
+    for r in rows:
+        lines.append(f"| {r['mode']} | {r['arm']} | {r['speed']:.2f} | "
+                     + " | ".join(f"{100 * r['state_share'].get(s, 0.0):.0f}%" for s in states) + " |")
+    return "\n".join(lines)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scene", type=int, default=2, help="paper scene index 0..2 (default 2: 5 parts)")
+    ap.add_argument("--seeds", choices=("tune", "report"), default="tune",
+                    help="TUNE_DEPLOY (default) or THROUGHPUT_DEPLOY, the held-out seeds of bench/seeds.py")
+    ap.add_argument("--n-seeds", type=int, default=None, help="only the first N seeds of the set")
+    ap.add_argument("--modes", nargs="+", choices=CYCLE_MODES, default=list(CYCLE_MODES))
+    ap.add_argument("--speeds", nargs="+", type=float, default=list(SPEEDS))
+    ap.add_argument("--through-rtde", action="store_true",
+                    help="also run the throughput cycle through the ur-rtde driver and the loopback controller")
+    ap.add_argument("--rtde-seeds", type=int, default=None, help="only the first N scenes through rtde")
+    ap.add_argument("--record-cost", action="store_true", help="measure --record's cost on the first scene")
     ap.add_argument("--inventory", default="")
     ap.add_argument("--calibration", default="")
+    ap.add_argument("--json", type=Path, default=None, help="write every row here")
     args = ap.parse_args()
     base = CellConfig(inventory_dir=args.inventory, calibration_file=args.calibration)
     recognizer = load_recognizer(base.inventory_dir)
-    calib = load_cell_calibration(base, d455_intrinsics(*base.camera_resolution), simulated=True)
+    T_flange_cam = load_cell_calibration(base, d455_intrinsics(*base.camera_resolution), simulated=True).T_flange_cam
+    jobs = scenes(args.seeds, args.n_seeds)
+    work = Path(tempfile.mkdtemp(prefix="bench_cell_"))
+    print(f"{len(jobs)} scenes ({args.seeds} seeds {jobs[0][1]}..{jobs[-1][1]}), runs in {work}", flush=True)
     rows = []
-    for speed in (0.25, 0.5, 1.0):
-        cfg = replace(base, speed_fraction=speed)
-        scene = build_sim_scene(PAPER_SCENES[args.scene], PAPER_SCENE_SEEDS[args.scene], cfg)
-        devices, _, _ = sim_devices(scene, cfg, recognizer, calib.T_flange_cam, seed=1)
-        runner = CellRunner(devices, cfg, RunRecorder(new_run_dir("/tmp/caliper_bench", f"speed{speed}")),
-                            log=lambda _m: None)
-        wall0, sim0 = time.perf_counter(), scene.world.data.time
-        summary = runner.run()
-        wall, sim = time.perf_counter() - wall0, scene.world.data.time - sim0
-        pointed = [c for c in runner.rec.cycles if c["outcome"] in ("identified", "wrong", "pointed")]
+    plan = [(m, f, False, jobs) for m in args.modes for f in args.speeds]
+    if args.through_rtde:
+        plan += [("throughput", f, True, jobs[:args.rtde_seeds] if args.rtde_seeds else jobs) for f in args.speeds]
+    for mode, speed, rtde, scene_jobs in plan:
+        cfg = replace(base, speed_fraction=speed, cycle_mode=mode)
+        row = Row(mode, speed, arm="UrRtdeArm" if rtde else "SimArm")
+        controller = None
+        if rtde:
+            from cell.rtde_cell import launch_cell_controller
 
-        def med(states, key):
-            return float(np.median([sum(s[key] for s in c["states"] if s["state"] in states) for c in pointed]))
-
-        perception, planning, motion = med(PERCEPTION, "t_wall_s"), med(("PLAN",), "t_wall_s"), med(MOVING, "t_sim_s")
-        rows.append((speed, len(pointed), summary["identified"], perception + planning + motion, perception,
-                     planning, motion, sim / wall))
-    print(f"{'speed':>5} {'parts':>5} {'ident':>5} {'cycle s':>8} {'percep s':>8} {'plan s':>7} {'motion s':>8} "
-          f"{'RTF':>5}")
-    for r in rows:
-        print(f"{r[0]:>5.2f} {r[1]:>5d} {r[2]:>5d} {r[3]:>8.2f} {r[4]:>8.2f} {r[5]:>7.2f} {r[6]:>8.2f} {r[7]:>5.2f}")
-    print("cycle = perception (wall) + planning (wall) + motion (simulated); RTF = simulated / wall time of the run")
+            controller = launch_cell_controller(cfg)
+        try:
+            for classes, seed in scene_jobs:
+                summary, cycles, wall, _ = run_one(cfg, classes, seed, recognizer, T_flange_cam, work, rtde=rtde)
+                row.add(summary, cycles, wall)
+        finally:
+            if controller is not None:
+                controller.stop()
+        rows.append(row.to_dict())
+        r = rows[-1]
+        print(f"{mode:<11} {row.arm:<9} speed {speed:.2f}: {r['s_per_part']:.2f} s/part, {r['parts_per_hour']:.0f} "
+              f"parts/h, identified {r['identified']}/{r['parts_total']}, wrong {r['wrong']}, violations "
+              f"{r['limit_violations']}, RTF {r['rtf']:.1f}", flush=True)
+    print()
+    print(table(rows))
+    print()
+    print("each state's share of the run's time (motion simulated, computing wall):")
+    print(shares(rows))
+    record = None
+    if args.record_cost:
+        cfg = replace(base, speed_fraction=1.0, cycle_mode="throughput")
+        (classes, seed), times = jobs[0], {}
+        for label, path in (("without", None), ("with", work / "record.mp4")):
+            summary, _, wall, frames = run_one(cfg, classes, seed, recognizer, T_flange_cam, work, video_path=path)
+            times[label] = (wall, summary["run_time_s"], frames)
+        record = {"scene_seed": seed, "wall_without_s": times["without"][0], "wall_with_s": times["with"][0],
+                  "frames": times["with"][2], "slowdown": times["with"][0] / times["without"][0]}
+        print(f"\n--record (throughput, speed 1.0, scene seed {seed}): wall {record['wall_without_s']:.1f} s without, "
+              f"{record['wall_with_s']:.1f} s with ({record['frames']} frames): {record['slowdown']:.1f}x")
+    if args.json is not None:
+        args.json.write_text(json.dumps({"seeds": args.seeds, "scenes": [s for _, s in jobs], "rows": rows,
+                                         "record": record}, indent=1))
 
 
 if __name__ == "__main__":

@@ -34,6 +34,17 @@ def major_axis_yaw_in_base(axes_cam: np.ndarray | None, T_base_cam: np.ndarray) 
     return float(np.arctan2(a[1], a[0]))
 
 
+def tool_yaw(T_base_tcp: np.ndarray) -> float:
+    """Yaw (rad, about base z) of the tool's x axis projected onto the table plane."""
+    return float(np.arctan2(T_base_tcp[1, 0], T_base_tcp[0, 0]))
+
+
+def fold_yaw(yaw_rad: float, ref_yaw_rad: float) -> float:
+    """The tool yaw (rad) within +-90 deg of `ref_yaw_rad` that lines the tool up with an axis of
+    yaw `yaw_rad` (an axis has no sign: yaw and yaw + pi are the same axis)."""
+    return float(ref_yaw_rad + (np.mod(yaw_rad - ref_yaw_rad + np.pi / 2, np.pi) - np.pi / 2))
+
+
 def hover_pose(p_base: np.ndarray, hover_height_m: float, reference_tcp: np.ndarray,
                yaw_rad: float | None = None) -> np.ndarray:
     """T_base_tcp hovering `hover_height_m` above p_base, tool z pointing down (-z of base).
@@ -44,12 +55,8 @@ def hover_pose(p_base: np.ndarray, hover_height_m: float, reference_tcp: np.ndar
     """
     if not np.all(np.isfinite(p_base)):
         raise ValueError(f"part point {p_base} is not finite")
-    ref_x = reference_tcp[:3, 0]
-    ref_yaw = float(np.arctan2(ref_x[1], ref_x[0]))
-    if yaw_rad is None:
-        yaw = ref_yaw
-    else:
-        yaw = ref_yaw + (np.mod(yaw_rad - ref_yaw + np.pi / 2, np.pi) - np.pi / 2)
+    ref_yaw = tool_yaw(reference_tcp)
+    yaw = ref_yaw if yaw_rad is None else fold_yaw(yaw_rad, ref_yaw)
     x = np.array([np.cos(yaw), np.sin(yaw), 0.0])
     z = np.array([0.0, 0.0, -1.0])
     y = np.cross(z, x)

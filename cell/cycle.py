@@ -44,7 +44,8 @@ from typing import Callable, Protocol
 import numpy as np
 
 from cell.annotation import LOOKED_AT, TARGET, cycle_target_mark
-from cell.backproject import compensate_goal, hover_pose, major_axis_yaw_in_base, part_point_in_base
+from cell.backproject import (compensate_goal, fold_yaw, hover_pose, major_axis_yaw_in_base, part_point_in_base,
+                              tool_yaw)
 from cell.config import CellConfig
 from cell.policies import selection_policy
 from cell.recheck import RecheckResult, recheck, sample as recheck_sample
@@ -72,6 +73,9 @@ MAX_STALE_FRAMES = 5
 # it again (the check cannot confirm it, e.g. in the arm's shadow) is left on the table, reported
 # in the cycle's `skipped`, rather than re-captured for ever.
 MAX_RECHECK_FAILURES = 2
+# The throughput cycle turns the wrist the short way from one part to the next, but no further
+# than this from its yaw at home (rad), so that the way home (EXIT) never unwinds a long drift.
+MAX_YAW_FROM_HOME_RAD = 0.75 * np.pi
 
 
 class CellFault(RuntimeError):
@@ -443,18 +447,29 @@ class CellRunner:
 
     def _nearest_sure(self) -> Judgement | None:
         """Throughput, under a policy that points at every sure part: the sure part of this capture
-        not yet tried that lies nearest the TCP (the same parts in the shortest order; a part
-        without depth under its mask comes last, and BACKPROJECT skips it)."""
+        not yet tried that is quickest to reach (the same parts in a shorter order). The cost is the
+        longer of the TCP's way across the table and the way the farthest tool point (the camera
+        housing) swings when the wrist turns to the part's axis, both in m; a part without depth
+        under its mask comes last (BACKPROJECT skips it)."""
         c = self._cycle
         sure = [j for j in c.judgements if j.sure and j.index not in c.tried]
         if not sure:
             return None
-        tcp = self.dev.model.fk_tcp(self.dev.arm.q())[:2, 3]
+        q = self.dev.arm.q()
+        T_tcp = self.dev.model.fk_tcp(q)
+        points = self.dev.checker.tool_point_positions(q[None])[0] - T_tcp[:3, 3]
+        radius = float(np.linalg.norm(points - np.outer(points @ T_tcp[:3, 2], T_tcp[:3, 2]), axis=1).max())
+        T_base_cam = c.T_base_flange @ self.dev.T_flange_cam
 
-        def distance(j: Judgement) -> float:
+        def cost(j: Judgement) -> float:
             p = self._point(j)
-            return float("inf") if p is None else float(np.linalg.norm(p[:2] - tcp))
-        return min(sure, key=distance)
+            if p is None:
+                return float("inf")
+            axes = j.recognition.measurement.axes_cam if self.cfg.align_yaw else None
+            yaw = major_axis_yaw_in_base(axes, T_base_cam)
+            turn = 0.0 if yaw is None else abs(fold_yaw(yaw, tool_yaw(T_tcp)) - tool_yaw(T_tcp))
+            return max(float(np.linalg.norm(p[:2] - T_tcp[:2, 3])), radius * turn)
+        return min(sure, key=cost)
 
     def _look_again(self) -> str:
         """Plan and check the move to a view centred over the part and back home."""
@@ -539,7 +554,13 @@ class CellRunner:
         c = self._cycle
         model, f = self.dev.model, self.cfg.speed_fraction
         q0 = self.dev.arm.q() if self.throughput else self.cfg.home_q
-        T_hover = hover_pose(c.p_base, self.cfg.hover_height_m, model.fk_tcp(q0), c.yaw)
+        reference = model.fk_tcp(q0)          # the wrist turns the short way from here ...
+        if c.yaw is not None and self.throughput:
+            home_yaw = tool_yaw(model.fk_tcp(self.cfg.home_q))
+            turned = fold_yaw(c.yaw, tool_yaw(reference)) - home_yaw
+            if abs(np.angle(np.exp(1j * turned))) > MAX_YAW_FROM_HOME_RAD:
+                reference = model.fk_tcp(self.cfg.home_q)     # ... but not too far from home
+        T_hover = hover_pose(c.p_base, self.cfg.hover_height_m, reference, c.yaw)
         try:
             T_hover = compensate_goal(T_hover, model, self.dev.arm, q0)
             T_above = T_hover.copy()
