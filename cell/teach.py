@@ -25,7 +25,7 @@ The routine (`TeachRoutine.run`), on the simulated or the real cell alike:
 
 Every capture is written at once in the benchmark layout (`TeachCaptures`: rgb/, 16-bit depth/,
 intrinsics.json, annotations.json with the accepted views' COCO masks; each image carries the
-flange pose it was taken from), so a stopped run keeps what it took and `caliper-cell enroll
+flange pose it was taken from; the home view of each face in home/), so a stopped run keeps what it took and `caliper-cell enroll
 --images` re-enrolls the class offline. The inventory changes only in step 6: a refusal, a fault
 or Ctrl-C (the arm stops) leaves it as it was. `contact_sheet` draws every view with its mask.
 """
@@ -216,9 +216,18 @@ class TeachCaptures:
     `enroll --images DIR` enrolls exactly them."""
 
     def __init__(self, folder: Path, name: str, coarse: str) -> None:
-        self.folder = LayoutFolder(folder, [{"id": 1, "name": name, "supercategory": coarse, "role": "probe"}])
+        category = [{"id": 1, "name": name, "supercategory": coarse, "role": "probe"}]
+        self.folder = LayoutFolder(folder, category)
+        self.home = LayoutFolder(Path(folder) / "home", category)
         self.dir, self.name = self.folder.dir, name
         self._ids: dict[int, int] = {}           # id(capture) -> image id
+
+    def add_home(self, face: int, frame: RGBDFrame, T_base_flange: np.ndarray, mask: np.ndarray) -> None:
+        """The part as the home view saw it on `face` (home/: its own layout folder, not in the
+        support pool: `caliper-cell onboard --live` calibrates fusion on these)."""
+        image_id = self.home.add_image(self.home.next_stem(f"home_f{face}_"), frame, T_base_flange, face=face)
+        self.home.annotate(image_id, self.name, mask, face=face)
+        self.home.flush()
 
     def add(self, c: Capture) -> None:
         """Write c's rgb and depth and rewrite annotations.json (atomically)."""
@@ -428,8 +437,9 @@ class TeachRoutine(CellRunner):
             raise TeachRefused(f"class {self.name!r} is already in the inventory; pass --replace to teach it again "
                                "(its bank is replaced), or choose another --name")
 
-    def _find_part(self) -> tuple[np.ndarray, RGBDFrame, np.ndarray]:
-        """From home: (p_base, the frame, T_base_flange) of the one part on the table."""
+    def _find_part(self, face: int) -> tuple[np.ndarray, RGBDFrame, np.ndarray]:
+        """From home: (p_base, the frame, T_base_flange) of the one part on the table (the frame
+        and the part's mask are saved in the captures' home/ folder)."""
         frame = self._grab()
         T_base_flange = self.dev.arm.flange_pose()
         dets = self._segment(frame)
@@ -441,6 +451,7 @@ class TeachRoutine(CellRunner):
             p_base = part_point_in_base(frame, dets[0].mask, T_base_flange, self.dev.T_flange_cam)
         except PerceptionError as err:
             raise TeachRefused(f"the part seen from home has no valid depth ({err}); check the camera's depth") from err
+        self.captures_store.add_home(face, frame, T_base_flange, dets[0].mask)
         self.log(f"part found at ({p_base[0] * 1000:.0f}, {p_base[1] * 1000:.0f}, {p_base[2] * 1000:.0f}) mm (base)")
         return p_base, frame, T_base_flange
 
@@ -468,7 +479,7 @@ class TeachRoutine(CellRunner):
 
     def _teach_face(self, face: int) -> None:
         r, prm = self.result, self.params
-        p_base, home_frame, T_home_flange = self._find_part()
+        p_base, _, T_home_flange = self._find_part(face)
         views = view_poses(p_base, prm, T_home_flange @ self.dev.T_flange_cam, self.dev.T_flange_cam,
                            self.dev.model.tcp, face)
         r.views_planned += len(views)

@@ -269,3 +269,18 @@ def test_teach_through_rtde_runs_the_same_routine_through_the_driver(inventory, 
     assert result.accepted == 3 and len(seen) == 3
     assert "screw_h" in Recognizer.load(inventory).class_names
     assert result.arm == UrRtdeArm.__name__
+
+
+def test_teach_into_a_new_inventory_creates_it_like_the_shipped_one(tmp_path, capsys):
+    inv = tmp_path / "my_parts"
+    assert main(["teach", "--sim", "nut_a", "--inventory", str(inv), "--azimuths", "6", "--elevations", "80",
+                 "--min-views", "3", "--captures", str(tmp_path / "v")]) == 0
+    out = capsys.readouterr().out
+    assert "created" in out and "nut_a is the only nut in the inventory" in out
+    manifest = json.loads((inv / "manifest.json").read_text())
+    shipped = json.loads((DEFAULT_INVENTORY / "manifest.json").read_text())
+    assert [c["name"] for c in manifest["classes"]] == ["nut_a"]
+    for key in ("head", "fusion", "segmenter", "support", "embedding_dim"):
+        assert manifest[key] == shipped[key]
+    assert main(["teach", "--sim", "nut_a", "--inventory", str(tmp_path / "v")]) == 2   # a folder, not an inventory
+    assert "holds no inventory" in capsys.readouterr().err

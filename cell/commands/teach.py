@@ -24,7 +24,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "what was captured stays on disk and the inventory is unchanged.")
     p.add_argument("--config", type=Path, default=None,
                    help="cell TOML (required on hardware; with --sim default: the built-in UR5e cell)")
-    p.add_argument("--inventory", type=Path, required=True, help="inventory directory to enroll into (must exist)")
+    p.add_argument("--inventory", type=Path, required=True,
+                   help="inventory directory to enroll into; a new (missing or empty) one is created with the shipped "
+                        "inventory's backbone, head and fusion and no classes")
     p.add_argument("--name", default=None, help="the new class's name (with --sim default: the sim class)")
     p.add_argument("--coarse", choices=COARSE_LABELS, default=None,
                    help="its coarse category (with --sim default: the sim class's)")
@@ -116,9 +118,11 @@ def run(args: argparse.Namespace) -> int:
                                   f"{{{','.join(COARSE_LABELS)}}} (or --sim CLASS for the simulated cell)")
             name, coarse = args.name, args.coarse
         if not (args.inventory / "manifest.json").is_file():
-            raise ConfigError(f"--inventory {args.inventory} holds no inventory (no manifest.json); start from a copy "
-                              "of the shipped one (perception/data/default_inventory) or build one with "
-                              "`caliper-cell onboard`")
+            if args.inventory.exists() and any(args.inventory.iterdir()):
+                raise ConfigError(f"--inventory {args.inventory} is a folder that holds no inventory (no manifest.json)"
+                                  "; give an inventory directory, or a new one to create")
+            new_inventory_like_shipped(args.inventory)
+            print(f"created {args.inventory}: no classes yet, the shipped inventory's backbone, head and fusion")
         recognizer = load_recognizer(str(args.inventory))
     except (ConfigError, ArtifactError, ValueError) as err:
         print(f"caliper-cell teach: {err}", file=sys.stderr)
@@ -155,6 +159,21 @@ def run(args: argparse.Namespace) -> int:
     return 130 if result.status == "interrupted" else 1 if result.status == "fault" else 2
 
 
+def new_inventory_like_shipped(root: Path) -> None:
+    """An empty inventory at `root` with the shipped inventory's backbone, head, fusion, segmenter
+    and support budget (perception/data/default_inventory), so taught classes embed as its do."""
+    from perception.fusion import FusionParams
+    from perception.inventory import Inventory
+    from perception.recognizer import DEFAULT_INVENTORY
+
+    shipped = Inventory.load(DEFAULT_INVENTORY).manifest
+    backbone = {k: v for k, v in shipped["backbone"].items() if k != "file"}
+    Inventory.create(root, backbone, head_file=DEFAULT_INVENTORY / shipped["head"]["file"],
+                     fusion=FusionParams.from_dict(shipped["fusion"]), segmenter=shipped["segmenter"],
+                     support_k=shipped["support"]["k"], support_seed=shipped["support"]["seed"],
+                     provenance={"built_by": "caliper-cell teach (a new inventory like the shipped one)"})
+
+
 def teach_in_sim(cls: str, name: str, coarse: str, recognizer, captures: Path, params, config_path: Path | None = None,
                  xy_m: tuple[float, float] | None = None, replace: bool = False, seed: int = 0,
                  through_rtde: bool = False, on_view=None, extra_parts: tuple = (), device_kwargs: dict | None = None):
@@ -187,25 +206,33 @@ def teach_in_sim(cls: str, name: str, coarse: str, recognizer, captures: Path, p
             devices, _, _ = sim_devices(scene, config, recognizer, calibration.T_flange_cam, seed=seed,
                                              **(device_kwargs or {}))
         operator = SimOperator(scene.world, 0, cls, np.random.default_rng(seed + 1))
-        routine = TeachRoutine(devices, config, name, coarse, captures, params, operator=operator, replace=replace,
-                               on_view=on_view or _progress_bar())
-        return routine.run()
+        bar = None if on_view is not None else _ProgressBar()
+        try:
+            return TeachRoutine(devices, config, name, coarse, captures, params, operator=operator, replace=replace,
+                                on_view=on_view or bar).run()
+        finally:
+            if bar is not None:
+                bar.close()
     finally:
         if controller is not None:
             controller.stop()
         scene.world.close()
 
 
-def _progress_bar():
-    """An on_view callback drawing a tqdm bar over the views taken."""
-    from tqdm import tqdm
+class _ProgressBar:
+    """An on_view callback drawing a tqdm bar over the views taken; `close()` when done."""
 
-    bar = tqdm(desc="views", unit="view", leave=False)
+    def __init__(self) -> None:
+        from tqdm import tqdm
 
-    def update(capture) -> None:
-        bar.update(1)
-        bar.set_postfix_str(f"face {capture.view.face}" + ("" if capture.accepted else " (refused)"))
-    return update
+        self.bar = tqdm(desc="views", unit="view", leave=False)
+
+    def __call__(self, capture) -> None:
+        self.bar.update(1)
+        self.bar.set_postfix_str(f"face {capture.view.face}" + ("" if capture.accepted else " (refused)"))
+
+    def close(self) -> None:
+        self.bar.close()
 
 
 def teach_on_hardware(config_path: Path, name: str, coarse: str, recognizer, captures: Path, params,
@@ -216,5 +243,8 @@ def teach_on_hardware(config_path: Path, name: str, coarse: str, recognizer, cap
     from cell.teach import TeachRoutine
 
     devices, config = hardware_devices(config_path, recognizer, yes, command="teach")
-    return TeachRoutine(devices, config, name, coarse, captures, params, replace=replace,
-                        on_view=_progress_bar()).run()
+    bar = _ProgressBar()
+    try:
+        return TeachRoutine(devices, config, name, coarse, captures, params, replace=replace, on_view=bar).run()
+    finally:
+        bar.close()
