@@ -2,45 +2,25 @@
 `chromium-driver`, which .ci/run installs), driven by selenium: it shows the state and the
 images of a simulated run, its Pause holds the simulated arm within its limits and Resume
 completes the cycle; exposed on the network it is read-only until the token is entered."""
-import shutil
 import time
 
 import numpy as np
 import pytest
-from selenium import webdriver
-from selenium.webdriver.chrome.service import Service
 from selenium.webdriver.common.by import By
 from selenium.webdriver.support.ui import WebDriverWait
 
+from cell.console.browser import BrowserMissing, headless_chromium
 from cell.console.server import Console
 from cell.states import State
 from console_helpers import start_console_run
 
-CHROMIUM, CHROMEDRIVER = "/usr/bin/chromium", "/usr/bin/chromedriver"
-# the machine has no network: without these chromium stalls on its background services
-CHROMIUM_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                  "--disable-background-networking", "--disable-component-update", "--disable-sync",
-                  "--window-size=1600,1100")
-
-
-def headless_chromium(user_data_dir) -> webdriver.Chrome:
-    """Debian's chromium through its chromedriver (selenium's manager never downloads one)."""
-    missing = [p for p in (CHROMIUM, CHROMEDRIVER) if shutil.which(p) is None]
-    if missing:
-        pytest.fail(f"{', '.join(missing)} not found: apt-get install -y chromium chromium-driver "
-                    "(.ci/run installs them before the tests)")
-    options = webdriver.ChromeOptions()
-    options.binary_location = CHROMIUM
-    for flag in CHROMIUM_FLAGS:
-        options.add_argument(flag)
-    options.add_argument(f"--user-data-dir={user_data_dir}")
-    return webdriver.Chrome(service=Service(executable_path=CHROMEDRIVER), options=options)
-
 
 @pytest.fixture
 def browser(tmp_path):
-    driver = headless_chromium(tmp_path / "chromium-profile")
-    driver.set_page_load_timeout(20)
+    try:
+        driver = headless_chromium(tmp_path / "chromium-profile")
+    except BrowserMissing as err:
+        pytest.fail(str(err))          # never a skip: CI installs the browser
     yield driver
     driver.quit()
 
@@ -76,6 +56,8 @@ def test_the_page_pauses_and_resumes_a_simulated_run(tmp_path, browser):
         wait.until(lambda d: text(d, "state") == "DONE")
         summary = run.finish()
         assert "identified" in text(browser, "cycles")
+        stats = browser.execute_script("return window.consoleStats")
+        assert stats["images"]["live"] >= 10 and stats["latencies"]      # pushed, not polled
     finally:
         run.console.close()
     assert summary["final_state"] == "DONE" and summary["identified"] == 1

@@ -125,10 +125,13 @@ class ConsoleHub:
     def publish(self, channel: str, bgr: np.ndarray, t: float) -> None:
         """A new image of `channel` (BGR uint8, seen at wall time t, s); encoded here (the
         publisher's thread, never the runner's)."""
-        jpeg = encode_jpeg(bgr)
+        self.publish_jpeg(channel, encode_jpeg(bgr), t, bgr.shape[1], bgr.shape[0])
+
+    def publish_jpeg(self, channel: str, jpeg: bytes, t: float, width: int, height: int) -> None:
+        """A new, already encoded image of `channel` (seen at wall time t, s; width x height px)."""
         with self._lock:
             seq = self._images[channel].seq + 1 if channel in self._images else 1
-            self._images[channel] = Image(channel, jpeg, seq, t, bgr.shape[1], bgr.shape[0])
+            self._images[channel] = Image(channel, jpeg, seq, t, width, height)
         self.changed()
 
     def image(self, channel: str) -> Image | None:

@@ -1,34 +1,38 @@
-"""The live camera of a simulated cell for the console, rendered off the runner's thread.
+"""The live camera of a simulated cell for the console, rendered in a process of its own.
 
-`SimLiveView` renders the wrist D455 (or any named camera) of a SimWorld at `fps` on its own
-thread, with its own MjData and renderer: each frame copies the world's joint positions (a
-read of the arrays the runner steps, never a call into the runner's MjData), runs the kinematics
-on the copy and renders it. The runner's physics, setpoints and captures are never waited on;
-a torn copy (read while a physics step writes) can only misplace one frame by one step.
-The frame carries the cell state and cycle (top left), so the page's still picture says what
-the cell is doing; the recognitions are drawn on the decision channel (cell/console/hub.py).
+Rendering 1280 x 720 with MuJoCo's software GL costs a few hundred ms of CPU a frame on the
+development machine; in the cell's process it would take turns with the streaming thread for the
+interpreter and the cores. So `SimLiveView` renders in a child process at a lower scheduling
+priority (`RENDER_NICE`), with its own copy of the world (rebuilt from the world's WorldSpec):
+a thread of the console copies the world's joint positions (`qpos`, one read of the arrays the
+runner steps, never a call into the runner's MjData) into shared memory `fps` times a second and
+asks for a frame; the child runs the kinematics on them, renders the wrist D455 (or any named
+camera), draws the caption (the cell's state) and sends back the JPEG, which the thread publishes
+on the hub's "live" channel. A torn copy (read while a physics step writes) can only misplace one
+frame by one step; a frame the child has not finished is simply not waited for.
 """
 from __future__ import annotations
 
-import gc
+import multiprocessing as mp
+import os
 import threading
 import time
+from multiprocessing import shared_memory
 from typing import Callable
 
-import cv2
-import mujoco
 import numpy as np
 
-from cell.annotation import FONT, draw_text_block, text_style
 from sim.world import WRIST_CAMERA, SimWorld
 
 LIVE_FPS = 4.0
+RENDER_NICE = 10           # the render process yields the cores to the cell's (Linux nice increment)
+CHILD_START_TIMEOUT_S = 30.0
 
 
 class SimLiveView:
-    """Publishes `world`'s `camera` to `hub` (ConsoleHub.publish, channel "live") at `fps`
-    (frames per wall-clock second), at the camera's resolution; `caption()` gives the line drawn
-    on each frame (e.g. the state)."""
+    """Publishes `world`'s `camera` to `hub` (ConsoleHub.publish_jpeg, channel "live") at up to
+    `fps` frames per wall-clock second at the camera's resolution; `caption()` gives the line
+    drawn on each frame (e.g. the state). `frames`: how many were published."""
 
     def __init__(self, world: SimWorld, hub, camera: str = WRIST_CAMERA, fps: float = LIVE_FPS,
                  caption: Callable[[], str] = lambda: ""):
@@ -36,49 +40,95 @@ class SimLiveView:
             raise ValueError(f"the live view's fps must be positive, got {fps}")
         self.world, self.hub, self.camera, self.fps, self.caption = world, hub, camera, float(fps), caption
         self.frames = 0
+        self.error: str = ""
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="console:live", daemon=True)
-        self.error: BaseException | None = None
 
     def start(self) -> "SimLiveView":
         self._thread.start()
         return self
 
     def _run(self) -> None:
+        qpos = self.world.data.qpos
+        shm = shared_memory.SharedMemory(create=True, size=qpos.nbytes)
+        shared = np.ndarray(qpos.shape, dtype=qpos.dtype, buffer=shm.buf)
+        ctx = mp.get_context("spawn")
+        ours, theirs = ctx.Pipe()
+        child = ctx.Process(target=_render_process, args=(self.world.spec, self.camera, shm.name, theirs),
+                            name="console-live-render", daemon=True)
         try:
-            intr = self.world.camera_intrinsics(self.camera)
-            model = self.world.model
-            data = mujoco.MjData(model)
-            renderer = mujoco.Renderer(model, intr.height, intr.width)
-            st = text_style(intr.height)
+            child.start()
+            if not ours.poll(CHILD_START_TIMEOUT_S):
+                raise RuntimeError(f"the live view's render process did not start within {CHILD_START_TIMEOUT_S:g} s")
+            width, height = ours.recv()
             period = 1.0 / self.fps
             next_t = time.monotonic()
+            while not self._stop.is_set():
+                shared[:] = qpos                          # one copy of the runner's joints
+                t_seen = time.time()
+                ours.send(self.caption())
+                while not ours.poll(0.1):                 # a frame in progress: wait for it, not for the cell
+                    if self._stop.is_set() or not child.is_alive():
+                        return
+                jpeg = ours.recv_bytes()
+                self.hub.publish_jpeg("live", jpeg, t_seen, width, height)
+                self.frames += 1
+                next_t = max(next_t + period, time.monotonic())
+                self._stop.wait(max(0.0, next_t - time.monotonic()))
+        except (OSError, EOFError, RuntimeError) as err:   # reported on the page's info, never raised into the cell
+            self.error = f"live view stopped: {err}"
+        finally:
             try:
-                while not self._stop.is_set():
-                    data.qpos[:] = self.world.data.qpos       # one copy of the runner's joints
-                    t_seen = time.time()
-                    mujoco.mj_kinematics(model, data)
-                    mujoco.mj_camlight(model, data)
-                    renderer.update_scene(data, camera=self.camera)
-                    bgr = cv2.cvtColor(renderer.render(), cv2.COLOR_RGB2BGR)
-                    text = self.caption()
-                    if text:
-                        w = cv2.getTextSize(text, FONT, st.scale, st.thickness)[0][0] + 2 * st.pad
-                        draw_text_block(bgr, (0, 0, w, st.line_px + st.pad), [text], [(255, 255, 255)], st)
-                    self.hub.publish("live", np.ascontiguousarray(bgr), t_seen)
-                    self.frames += 1
-                    next_t = max(next_t + period, time.monotonic())
-                    self._stop.wait(max(0.0, next_t - time.monotonic()))
-            finally:
-                # free the GL context on the thread that made it current, and collect this thread's
-                # garbage here: a renderer finalised later on another thread (during a parse) upset
-                # CPython 3.11's AST recursion check ("AST constructor recursion depth mismatch")
-                renderer.close()
-                del renderer, data
-                gc.collect()
-        except BaseException as err:  # noqa: BLE001 - reported by the console, never raised into the cell
-            self.error = err
+                ours.send(None)
+            except (OSError, BrokenPipeError):
+                pass
+            child.join(timeout=5.0)
+            if child.is_alive():
+                child.terminate()
+            ours.close()
+            del shared
+            shm.close()
+            shm.unlink()
 
     def stop(self) -> None:
         self._stop.set()
-        self._thread.join(timeout=5.0)
+        self._thread.join(timeout=10.0)
+
+
+def _render_process(spec, camera: str, shm_name: str, conn) -> None:
+    """The child: its own SimWorld from `spec`; per request (the caption; None ends it) render the
+    camera at the joints in shared memory and send back the JPEG."""
+    import cv2
+    import mujoco
+
+    from cell.annotation import FONT, draw_text_block, text_style
+    from cell.console.hub import encode_jpeg
+
+    os.nice(RENDER_NICE)
+    world = SimWorld(spec)
+    shm = shared_memory.SharedMemory(name=shm_name)
+    qpos = np.ndarray(world.data.qpos.shape, dtype=world.data.qpos.dtype, buffer=shm.buf)
+    intr = world.camera_intrinsics(camera)
+    renderer = mujoco.Renderer(world.model, intr.height, intr.width)
+    st = text_style(intr.height)
+    conn.send((intr.width, intr.height))
+    try:
+        while True:
+            caption = conn.recv()
+            if caption is None:
+                return
+            world.data.qpos[:] = qpos
+            mujoco.mj_kinematics(world.model, world.data)
+            mujoco.mj_camlight(world.model, world.data)
+            renderer.update_scene(world.data, camera=camera)
+            bgr = cv2.cvtColor(renderer.render(), cv2.COLOR_RGB2BGR)
+            if caption:
+                w = cv2.getTextSize(caption, FONT, st.scale, st.thickness)[0][0] + 2 * st.pad
+                draw_text_block(bgr, (0, 0, w, st.line_px + st.pad), [caption], [(255, 255, 255)], st)
+            conn.send_bytes(encode_jpeg(np.ascontiguousarray(bgr)))
+    except (EOFError, OSError):
+        return                                  # the console went away
+    finally:
+        renderer.close()
+        del qpos
+        shm.close()

@@ -5,6 +5,10 @@ const CHANNELS = ["live", "decision"];
 const $ = (id) => document.getElementById(id);
 const urls = {};
 let last = null;
+// what this page received, for tests and bench/bench_console.py: images per channel, and per new
+// transition the delay from the cell's transition to this page (s, one machine's clock)
+window.consoleStats = { images: { live: 0, decision: 0 }, latencies: [] };
+let lastTransitionAt = 0;
 
 const fragment = new URLSearchParams(location.hash.slice(1));
 if (fragment.get("token")) { sessionStorage.setItem("console-token", fragment.get("token")); history.replaceState(null, "", location.pathname); }
@@ -24,6 +28,9 @@ function rows(table, items, cells, cls) {
 }
 
 function render(s) {
+  for (const t of s.transitions) {   // the first message's transitions happened before this page: not timed
+    if (t.at > lastTransitionAt) { if (last) window.consoleStats.latencies.push(Date.now() / 1000 - t.at); lastTransitionAt = t.at; }
+  }
   last = s;
   $("state").textContent = s.state; $("state").dataset.state = s.state;
   const c = s.controls || {};
@@ -57,6 +64,7 @@ function render(s) {
 
 function showImage(buf) {
   const ch = CHANNELS[new Uint8Array(buf, 0, 1)[0]];
+  window.consoleStats.images[ch] += 1;
   const url = URL.createObjectURL(new Blob([buf.slice(1)], { type: "image/jpeg" }));
   $(ch).src = url;
   if (urls[ch]) URL.revokeObjectURL(urls[ch]);

@@ -1,0 +1,36 @@
+"""Debian's headless chromium driven by selenium, for the console's browser test and bench
+(selenium is a dev dependency: imported here only when called)."""
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+CHROMIUM, CHROMEDRIVER = "/usr/bin/chromium", "/usr/bin/chromedriver"
+# the cell's machines may have no network: without these chromium stalls on its background services
+CHROMIUM_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                  "--disable-background-networking", "--disable-component-update", "--disable-sync")
+
+
+class BrowserMissing(RuntimeError):
+    """chromium or chromedriver is not installed."""
+
+
+def headless_chromium(user_data_dir: Path, window: tuple[int, int] = (1600, 1100)):
+    """A selenium Chrome driver on Debian's chromium and its chromedriver (never a downloaded one),
+    with a fresh profile in `user_data_dir` and a window of `window` (w, h) px."""
+    missing = [p for p in (CHROMIUM, CHROMEDRIVER) if shutil.which(p) is None]
+    if missing:
+        raise BrowserMissing(f"{', '.join(missing)} not found: apt-get install -y chromium chromium-driver "
+                             "(.ci/run installs them before the tests)")
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    options = webdriver.ChromeOptions()
+    options.binary_location = CHROMIUM
+    for flag in CHROMIUM_FLAGS:
+        options.add_argument(flag)
+    options.add_argument(f"--window-size={window[0]},{window[1]}")
+    options.add_argument(f"--user-data-dir={user_data_dir}")
+    driver = webdriver.Chrome(service=Service(executable_path=CHROMEDRIVER), options=options)
+    driver.set_page_load_timeout(20)
+    return driver
