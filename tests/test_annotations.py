@@ -175,14 +175,11 @@ def test_a_video_frame_carries_the_legend_and_an_unshrunk_inset_with_the_target_
     cycle = SimpleNamespace(index=1, target=j, judgements=[j], frame=SimpleNamespace(rgb=_grey(), intrinsics=intr),
                             T_base_flange=np.eye(4), p_base=p_cam, pointing_error_mm=0.4)
     recognizer = SimpleNamespace(class_names=["nut_a"], profiles=[SizeProfile(np.log(0.021), 0.03, np.log(0.008), 0.04, 5)])
-    frames = []
     video = SceneRecorder(tmp_path / "v.mp4")
-    video._world = SimpleNamespace(render=lambda *a, **k: (np.zeros((540, 960, 3), np.uint8), None, None))
     video._runner = SimpleNamespace(state=SimpleNamespace(value="HOVER"), _cycle=cycle,
                                     dev=SimpleNamespace(T_flange_cam=np.eye(4), recognizer=recognizer))
-    video._writer = SimpleNamespace(write=frames.append, release=lambda: None)
-    video._on_motion(0.0)
-    (img,) = frames
+    img = video.frame(np.zeros((540, 960, 3), np.uint8), *video._overlay())
+    video.close()
     assert img.shape == (H, W, 3)
     st = text_style(H)
     assert tuple(img[st.pad + st.cap_px // 2, st.pad + st.cap_px // 2]) == TARGET_BGR    # the legend, top left
