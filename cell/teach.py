@@ -538,18 +538,27 @@ class TeachRoutine(CellRunner):
             self.log(f"view {ok[k].view.index} refused: mask area {ratio:.2f} x the other views' median")
 
     def _enroll(self) -> None:
+        """Enroll the accepted views (perception.enroll_class through the recognizer). With
+        --replace the new class is enrolled under a temporary name first (the slow part: embedding
+        and measuring), then swapped in by manifest writes only, so a stop midway leaves the old
+        class or the new one, never neither."""
         r = self.result
         ok = [c for c in r.captures if c.accepted]
         rec = self.dev.recognizer
         frames, masks = [c.frame for c in ok], [c.mask for c in ok]
-        from perception.enroll import measure_views
-
-        if not any(m.reliable for m in measure_views(frames, masks, rec.measure_params)):
-            raise TeachRefused(f"no view of {self.name} gave a reliable size; check that the depth covers the part")
-        if self.replace and self.name in rec.class_names:
+        provenance = {"captures": r.captures_dir, "faces": r.faces, "views": len(ok)}
+        replacing = self.replace and self.name in rec.class_names
+        target = f"{self.name}.teach-new" if replacing else self.name
+        try:
+            report = rec.enroll(target, self.coarse, frames, masks, source="teach", provenance=provenance)
+        except InventoryError as err:
+            raise TeachRefused(f"{self.name} could not be enrolled: {err}") from err
+        if replacing:
+            inv = rec.inventory
+            bank, profile = inv.bank(target), inv.size_profile(target)
             rec.remove(self.name)
-        report = rec.enroll(self.name, self.coarse, frames, masks, source="teach",
-                            provenance={"captures": r.captures_dir, "faces": r.faces, "views": len(ok)})
+            inv.add_class(self.name, self.coarse, bank, profile, dict(provenance, source="teach", replaced=True))
+            rec.remove(target)
         r.n_support, r.n_reliable = report.n_support, report.n_reliable
         r.separability = separability_report(rec, self.name)
 
