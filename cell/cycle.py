@@ -69,10 +69,11 @@ RECOVERY_SPEED_FRACTION = 0.1
 # Frames in a row a capture may drop for having been exposed before the arm came to rest (a
 # pipeline's queued frame set, exposed while the arm moved) before it faults.
 MAX_STALE_FRAMES = 5
-# The throughput cycle: a part whose re-check failed this many times where a fresh capture saw
-# it again (the check cannot confirm it, e.g. in the arm's shadow) is left on the table, reported
-# in the cycle's `skipped`, rather than re-captured for ever.
-MAX_RECHECK_FAILURES = 2
+# The throughput cycle: a part whose re-check fails where a fresh capture saw it again, as the
+# first part of that capture (no later than the stop-and-go cycle would point at it), is pointed
+# at on that capture (the check cannot confirm this part from there); a part whose re-check failed
+# this many times all the same is left on the table (the cycle's `skipped`), so re-captures end.
+MAX_RECHECK_FAILURES = 3
 # The throughput cycle turns the wrist the short way from one part to the next, but no further
 # than this from its yaw at home (rad), so that the way home (EXIT) never unwinds a long drift.
 MAX_YAW_FROM_HOME_RAD = 0.75 * np.pi
@@ -455,6 +456,9 @@ class CellRunner:
         sure = [j for j in c.judgements if j.sure and j.index not in c.tried]
         if not sure:
             return None
+        failed = [j for j in sure if self._point(j) is not None and self._recheck_failed_at(self._point(j))]
+        if failed:          # a part whose re-check failed goes first after the re-capture (see _recheck)
+            return failed[0]
         q = self.dev.arm.q()
         T_tcp = self.dev.model.fk_tcp(q)
         points = self.dev.checker.tool_point_positions(q[None])[0] - T_tcp[:3, 3]
@@ -539,7 +543,7 @@ class CellRunner:
             return "skip"
         axes = rec.measurement.axes_cam if self.cfg.align_yaw else None
         c.yaw = major_axis_yaw_in_base(axes, T_base_flange @ self.dev.T_flange_cam)
-        failed = sum(np.linalg.norm(p[:2] - c.p_base[:2]) <= SAME_PART_M for p in self._recheck_failures)
+        failed = self._recheck_failed_at(c.p_base)
         if failed >= MAX_RECHECK_FAILURES:
             c.skipped.append({"index": c.target.index, "class": rec.fine_class,
                               "reason": f"its re-check failed {failed} times where fresh captures saw it: the check "
@@ -606,12 +610,24 @@ class CellRunner:
         T_base_cam0 = c.target_T_base_flange @ self.dev.T_flange_cam
         result: RecheckResult = recheck(recheck_sample(c.target_frame, c.target.recognition.mask, others, T_base_cam0),
                                         frame, self.dev.arm.flange_pose() @ self.dev.T_flange_cam)
-        c.rechecks.append({"target": c.target.index, **result.record()})
+        record = {"target": c.target.index, **result.record()}
+        c.rechecks.append(record)
         if result.unchanged:
+            return "ok"
+        fresh = c.capture_cycle == c.index          # captured in this cycle: no part pointed at since
+        if fresh and self._recheck_failed_at(c.p_base):
+            record["pointed_anyway"] = ("its re-check failed where this capture saw it again; pointed at on this "
+                                        "capture, taken just before the move (as the stop-and-go cycle would)")
+            self.log(f"cycle {c.index}: {c.target.recognition.fine_class}: {record['pointed_anyway']}")
+            self._recheck_failures.append(c.p_base.copy())
             return "ok"
         self._recheck_failures.append(c.p_base.copy())
         self.log(f"cycle {c.index}: {c.target.recognition.fine_class} not pointed at: {result.why}; capturing again")
         return "changed"
+
+    def _recheck_failed_at(self, p_base: np.ndarray) -> int:
+        """How many re-checks this run failed on a part within SAME_PART_M of p_base (base, m)."""
+        return sum(float(np.linalg.norm(p[:2] - p_base[:2])) <= SAME_PART_M for p in self._recheck_failures)
 
     def _hover(self) -> str:
         c = self._cycle

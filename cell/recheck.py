@@ -5,17 +5,20 @@ one capture in turn, so a part may be pointed at seconds after the frame it was 
 the operator may have moved it meanwhile. Before each approach the arm rests above the target
 and the wrist camera takes a fresh frame. Depth is no use there (the camera is ~0.2 m above the
 table, under the D455's Min-Z of 0.52 m), so the check compares colours: the target's pixels and
-a ring of table around it in the capture (`sample`) are carried to the table as 3-D points (each
-pixel's ray cut with the horizontal plane at the median height of the target's, or the ring's,
-depth: no per-pixel depth noise), projected into the fresh frame, and the colours the two views
-see at the same points are correlated (zero-mean normalised cross-correlation over the three
-channels). A part in place keeps its contrast with the table around it (score near 1); a part
-taken away or moved by a few centimetres leaves table where it was (score near 0).
+a ring of table around it in the capture (`sample`) become 3-D points (a target pixel at its own
+depth, the ring's pixels, and a target pixel without depth, where its ray meets the horizontal
+plane at the median height of their depth), are projected into the fresh frame, and the colours
+the two views see at the same points are correlated (zero-mean normalised cross-correlation
+over the three channels). A part in place keeps its contrast with the table around it (score
+near 1); a part taken away or moved by a centimetre or more leaves table where it was.
 
-Measured on tune scenes 1000-1003 (37 parts, moving each part in the simulated world, see
-bench/reports/throughput.md): unchanged 0.56-0.99, moved 10 mm up to 0.53, moved 20 mm up to
-0.41, moved 40 mm up to 0.24. MIN_SCORE = 0.5 therefore catches any move of 20 mm or more and most
-of 10 mm; a smaller nudge can pass. A false alarm costs only a re-capture. Frames: base (m).
+Chosen on the throughput cycle's own re-checks in tune scenes 1000-1009 (66 re-checks; each
+part then moved in the simulated world and the fresh frame rendered again, bench/reports/
+throughput.md): unchanged 0.49-0.98 (5th percentile 0.53), moved 10 mm at most 0.43, 20 mm at
+most 0.38, 40 mm at most 0.23, taken away at most 0.12. MIN_SCORE = 0.45 caught every move of 10 mm
+or more there; a smaller nudge can pass. A false alarm costs a re-capture (cell/cycle.py: a part
+whose check fails again on a fresh capture, as that capture's first part, is pointed at on it).
+Frames: base (m).
 """
 from __future__ import annotations
 
@@ -28,7 +31,7 @@ from motion.transforms import inv_T
 from perception.frames import RGBDFrame
 from perception.geometry import pixel_rays
 
-MIN_SCORE = 0.5          # the correlation a target in place reaches (module docstring)
+MIN_SCORE = 0.45         # the correlation a target in place reaches (module docstring)
 MIN_IN_VIEW = 0.6        # the share of the sampled points the fresh frame must see
 RING_PX = 12             # the table ring's width around the target in the capture (px, ~12 mm at 0.65 m)
 OTHERS_MARGIN_PX = 3     # other parts' masks, grown by this, are left out of the ring (they may be taken away)
@@ -62,18 +65,19 @@ def _disc(radius_px: int) -> np.ndarray:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius_px + 1, 2 * radius_px + 1))
 
 
-def _on_plane(frame: RGBDFrame, pixels: np.ndarray, T_base_cam: np.ndarray) -> np.ndarray | None:
+def _on_plane(frame: RGBDFrame, pixels: np.ndarray, T_base_cam: np.ndarray, own_depth: bool = False
+              ) -> np.ndarray | None:
     """The base points (N, 3) where the rays of `pixels` (H x W bool) meet the horizontal plane at
-    the median base height of their valid depth; None without valid depth or with a ray that
-    does not reach the plane."""
+    the median base height of their valid depth (`own_depth`: a pixel with valid depth at that
+    depth instead); None without valid depth or with a ray that does not reach the plane."""
     v, u = np.nonzero(pixels)
     valid = frame.depth[v, u] > 0
     if not valid.any():
         return None
     x, y = pixel_rays(u, v, frame.intrinsics)
     rays_cam = np.stack([x, y, np.ones_like(x)], axis=1)
-    z = rays_cam[valid] * frame.depth[v, u][valid, None]
-    z_plane = float(np.median(z @ T_base_cam[:3, :3].T[:, 2] + T_base_cam[2, 3]))
+    p_cam = rays_cam[valid] * frame.depth[v, u][valid, None]
+    z_plane = float(np.median(p_cam @ T_base_cam[2, :3] + T_base_cam[2, 3]))
     d = rays_cam @ T_base_cam[:3, :3].T
     o = T_base_cam[:3, 3]
     if np.any(np.abs(d[:, 2]) < 1e-9):
@@ -81,7 +85,10 @@ def _on_plane(frame: RGBDFrame, pixels: np.ndarray, T_base_cam: np.ndarray) -> n
     lam = (z_plane - o[2]) / d[:, 2]
     if np.any(lam <= 0):
         return None
-    return o + lam[:, None] * d
+    points = o + lam[:, None] * d
+    if own_depth:
+        points[valid] = p_cam @ T_base_cam[:3, :3].T + o
+    return points
 
 
 def sample(frame: RGBDFrame, mask: np.ndarray, others: np.ndarray, T_base_cam: np.ndarray) -> RecheckSample | None:
@@ -91,7 +98,7 @@ def sample(frame: RGBDFrame, mask: np.ndarray, others: np.ndarray, T_base_cam: n
     mask = np.asarray(mask, bool)
     ring = cv2.dilate(mask.astype(np.uint8), _disc(RING_PX)).astype(bool) & ~mask
     ring &= ~cv2.dilate(np.asarray(others, np.uint8), _disc(OTHERS_MARGIN_PX)).astype(bool)
-    target_pts, ring_pts = _on_plane(frame, mask, T_base_cam), _on_plane(frame, ring, T_base_cam)
+    target_pts, ring_pts = _on_plane(frame, mask, T_base_cam, own_depth=True), _on_plane(frame, ring, T_base_cam)
     if target_pts is None or ring_pts is None:
         return None
     rgb = np.concatenate([frame.rgb[mask], frame.rgb[ring]]).astype(np.float64)

@@ -158,3 +158,17 @@ def test_a_part_moved_between_pointings_is_caught_before_its_pointing(tmp_path, 
     assert summary["identified"] == 3 and summary["wrong"] == 0 and summary["missed"] == 0
     assert summary["pointing_error_mm_max"] <= 3.0 and summary["limit_violations"] == 0
     assert not scene.present()
+
+
+def test_a_part_its_recheck_cannot_confirm_is_pointed_at_on_a_fresh_capture_not_recaptured_for_ever(
+        tmp_path, recognizer, monkeypatch):
+    monkeypatch.setattr("cell.recheck.MIN_SCORE", 1.01)     # no re-check can pass: every part looks moved
+    summary, scene, _ = run(tmp_path, recognizer)
+    assert summary["final_state"] == "DONE" and summary["identified"] == 3 and summary["wrong"] == 0
+    cycles = read_cycles(summary)
+    for c in cycles[:3]:
+        # refused on the capture it was chosen from, then pointed at as the first part of a new capture
+        assert [r["unchanged"] for r in c["rechecks"]] == [False, False]
+        assert "pointed_anyway" not in c["rechecks"][0] and "pointed_anyway" in c["rechecks"][1]
+        assert c["capture_cycle"] == c["cycle"]
+    assert not scene.present()
