@@ -112,7 +112,8 @@ def one_run(condition: str, tmp: Path) -> dict:
     return out
 
 
-def jitter(runs: int) -> dict[str, dict[str, float]]:
+def jitter(runs: int, lines: list[str]) -> dict[str, dict[str, float]]:
+    """Median per condition over `runs` alternating runs; each run's line is appended to `lines`."""
     from cell.config import CellConfig
     from cell.rtde_cell import launch_cell_controller
 
@@ -121,8 +122,8 @@ def jitter(runs: int) -> dict[str, dict[str, float]]:
         for k in range(runs):
             for condition in CONDITIONS:
                 stats = one_run(condition, Path(tmp))
-                print(f"run {k + 1}/{runs} {condition}: " + ", ".join(f"{key} {v:.3f}" for key, v in stats.items()),
-                      flush=True)
+                lines.append(f"run {k + 1}/{runs} {condition}: " + ", ".join(f"{key} {v:.3f}" for key, v in stats.items()))
+                print(lines[-1], flush=True)
                 for key, v in stats.items():
                     rows[condition].setdefault(key, []).append(v)
     return {c: {key: float(np.median(v)) for key, v in r.items()} for c, r in rows.items()}
@@ -189,11 +190,13 @@ def main() -> None:
     if args.screenshot is not None:
         screenshot(args.screenshot)
         return
-    table = report(jitter(args.runs), args.runs)
+    lines: list[str] = []
+    table = report(jitter(args.runs, lines), args.runs)
     print(table)
     if args.out is not None:
+        runs = "\n".join(f"    {line}" for line in lines)
         args.out.write_text(f"# Console vs control loop (issue 17)\n\n`python bench/bench_console.py --runs "
-                            f"{args.runs}`\n\n{table}\n")
+                            f"{args.runs}`\n\n{table}\n\nEach run:\n\n{runs}\n")
 
 
 if __name__ == "__main__":

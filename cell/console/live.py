@@ -1,9 +1,12 @@
 """The live camera of a simulated cell for the console, rendered in a process of its own.
 
-Rendering 1280 x 720 with MuJoCo's software GL costs a few hundred ms of CPU a frame on the
-development machine; in the cell's process it would take turns with the streaming thread for the
-interpreter and the cores. So `SimLiveView` renders in a child process at a lower scheduling
-priority (`RENDER_NICE`), with its own copy of the world (rebuilt from the world's WorldSpec):
+Rendering 1280 x 720 with MuJoCo's software GL as the camera does (4x multisampling, 4096 px
+shadow maps) costs about 0.36 s of CPU a frame on the development machine; in the cell's process
+it would take turns with the streaming thread for the interpreter and the cores. So the live view
+is a preview render (no multisampling, shadows or reflections: about 0.05 s a frame; the cell's
+decisions are made, and drawn, on the camera's own full render) made in a child process at a
+lower scheduling priority (`RENDER_NICE`), with its own copy of the world (rebuilt from the
+world's WorldSpec):
 a thread of the console copies the world's joint positions (`qpos`, one read of the arrays the
 runner steps, never a call into the runner's MjData) into shared memory `fps` times a second and
 asks for a frame; the child runs the kinematics on them, renders the wrist D455 (or any named
@@ -106,6 +109,7 @@ def _render_process(spec, camera: str, shm_name: str, conn) -> None:
 
     os.nice(RENDER_NICE)
     world = SimWorld(spec)
+    world.model.vis.quality.offsamples = 0        # a preview: no multisampling (before the GL context)
     shm = shared_memory.SharedMemory(name=shm_name)
     qpos = np.ndarray(world.data.qpos.shape, dtype=world.data.qpos.dtype, buffer=shm.buf)
     intr = world.camera_intrinsics(camera)
@@ -121,6 +125,8 @@ def _render_process(spec, camera: str, shm_name: str, conn) -> None:
             mujoco.mj_kinematics(world.model, world.data)
             mujoco.mj_camlight(world.model, world.data)
             renderer.update_scene(world.data, camera=camera)
+            renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+            renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
             bgr = cv2.cvtColor(renderer.render(), cv2.COLOR_RGB2BGR)
             if caption:
                 w = cv2.getTextSize(caption, FONT, st.scale, st.thickness)[0][0] + 2 * st.pad
