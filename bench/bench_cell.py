@@ -64,12 +64,15 @@ class Row:
     errors_mm: list = field(default_factory=list)
     part_times_s: list = field(default_factory=list)
     state_s: dict = field(default_factory=dict)
+    scenes: list = field(default_factory=list)     # per scene: seed, run time (s), parts pointed at, wall (s)
 
-    def add(self, summary: dict, cycles: list[dict], wall_s: float) -> None:
+    def add(self, summary: dict, cycles: list[dict], wall_s: float, seed: int) -> None:
         for key in ("parts_total", "identified", "wrong", "not_sure", "missed", "limit_violations"):
             setattr(self, key, getattr(self, key) + (summary[key] or 0))
         self.faults += len(summary["faults"])
         self.run_time_s += summary["run_time_s"]
+        self.scenes.append({"seed": seed, "run_time_s": summary["run_time_s"], "pointed": summary["pointed"],
+                            "identified": summary["identified"], "wall_s": wall_s})
         self.wall_s += wall_s
         self.errors_mm += summary["_pointing_errors_mm"]
         self.part_times_s += [c["cycle_time_s"] for c in cycles if c["outcome"] in POINTED]
@@ -100,6 +103,7 @@ class Row:
             "cycle_s_median": float(np.median(self.part_times_s)) if self.part_times_s else None,
             "run_time_s": self.run_time_s, "wall_s": self.wall_s, "rtf": self.run_time_s / self.wall_s,
             "state_share": {k: v / total for k, v in sorted(self.state_s.items(), key=lambda kv: -kv[1])},
+            "scenes": self.scenes,
         }
 
 
@@ -109,15 +113,16 @@ def scenes(seed_set: str, n: int | None) -> list[tuple[tuple[str, ...], int]]:
     return [(tuple(PAPER_SCENES[s % len(PAPER_SCENES)]), s) for s in seeds]
 
 
-def run_one(cfg: CellConfig, classes, seed: int, recognizer, T_flange_cam, work: Path, rtde: bool = False,
+def run_one(cfg: CellConfig, classes, seed: int, recognizer, T_flange_cam, work: Path, rtde: str = "",
             video_path: Path | None = None) -> tuple[dict, list[dict], float, int]:
-    """One scene: (summary, cycle records, wall s, video frames)."""
+    """One scene: (summary, cycle records, wall s, video frames); `rtde`: the loopback controller's
+    host to drive the arm through ("" = the in-process SimArm)."""
     scene = build_sim_scene(classes, seed, cfg)
     try:
         if rtde:
             from cell.rtde_cell import rtde_devices
 
-            devices, arm, _ = rtde_devices(scene, cfg, recognizer, T_flange_cam, seed=seed)
+            devices, arm, _ = rtde_devices(scene, cfg, recognizer, T_flange_cam, seed=seed, host=rtde)
         else:
             devices, arm, _ = sim_devices(scene, cfg, recognizer, T_flange_cam, seed=seed)
         runner = CellRunner(devices, cfg, RunRecorder(new_run_dir(work, f"{cfg.cycle_mode}-{cfg.speed_fraction}")),
@@ -173,6 +178,8 @@ def main() -> None:
     ap.add_argument("--through-rtde", action="store_true",
                     help="also run the throughput cycle through the ur-rtde driver and the loopback controller")
     ap.add_argument("--rtde-seeds", type=int, default=None, help="only the first N scenes through rtde")
+    ap.add_argument("--rtde-host", default="127.0.0.2",
+                    help="the loopback controller's address (default 127.0.0.2: beside a controller on 127.0.0.1)")
     ap.add_argument("--record-cost", action="store_true", help="measure --record's cost on the first scene")
     ap.add_argument("--inventory", default="")
     ap.add_argument("--calibration", default="")
@@ -185,9 +192,10 @@ def main() -> None:
     work = Path(tempfile.mkdtemp(prefix="bench_cell_"))
     print(f"{len(jobs)} scenes ({args.seeds} seeds {jobs[0][1]}..{jobs[-1][1]}), runs in {work}", flush=True)
     rows = []
-    plan = [(m, f, False, jobs) for m in args.modes for f in args.speeds]
+    plan = [(m, f, "", jobs) for m in args.modes for f in args.speeds]
     if args.through_rtde:
-        plan += [("throughput", f, True, jobs[:args.rtde_seeds] if args.rtde_seeds else jobs) for f in args.speeds]
+        plan += [("throughput", f, args.rtde_host, jobs[:args.rtde_seeds] if args.rtde_seeds else jobs)
+                 for f in args.speeds]
     for mode, speed, rtde, scene_jobs in plan:
         cfg = replace(base, speed_fraction=speed, cycle_mode=mode)
         row = Row(mode, speed, arm="UrRtdeArm" if rtde else "SimArm")
@@ -195,11 +203,11 @@ def main() -> None:
         if rtde:
             from cell.rtde_cell import launch_cell_controller
 
-            controller = launch_cell_controller(cfg)
+            controller = launch_cell_controller(cfg, host=rtde)
         try:
             for classes, seed in scene_jobs:
                 summary, cycles, wall, _ = run_one(cfg, classes, seed, recognizer, T_flange_cam, work, rtde=rtde)
-                row.add(summary, cycles, wall)
+                row.add(summary, cycles, wall, seed)
         finally:
             if controller is not None:
                 controller.stop()
@@ -213,6 +221,17 @@ def main() -> None:
     print()
     print("each state's share of the run's time (motion simulated, computing wall):")
     print(shares(rows))
+    for r in rows:
+        if r["arm"] == "SimArm":
+            continue
+        seeds = {x["seed"] for x in r["scenes"]}
+        sim = next((x for x in rows if x["arm"] == "SimArm" and x["mode"] == r["mode"] and x["speed"] == r["speed"]), None)
+        if sim is not None:
+            same = [x for x in sim["scenes"] if x["seed"] in seeds]
+            s_sim = sum(x["run_time_s"] for x in same) / max(1, sum(x["pointed"] for x in same))
+            r["in_process_s_per_part_same_scenes"] = s_sim
+            print(f"through rtde, {r['mode']} at {r['speed']:.2f}: {r['s_per_part']:.2f} s/part against {s_sim:.2f} "
+                  f"in-process on the same {len(seeds)} scenes ({100 * (r['s_per_part'] / s_sim - 1):+.1f} %)")
     record = None
     if args.record_cost:
         cfg = replace(base, speed_fraction=1.0, cycle_mode="throughput")
