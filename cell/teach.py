@@ -18,8 +18,9 @@ The routine (`TeachRoutine.run`), on the simulated or the real cell alike:
    fy)) is more than `area_ratio` away from the median of the face's other views;
 5. the operator turns the part onto its next stable face (Enter, or `s` to skip; the simulated
    operator flips it: `SimOperator`) and steps 1-4 run again, up to `max_faces`;
-6. the class is enrolled from the accepted views (support pool and live size profile, through the
-   inventory's own backbone and head: the other classes' banks are not rewritten), and its
+6. the class is enrolled from the accepted views (support pool, with each view also under two
+   other lamps, and the live size profile of the views, through the inventory's own backbone and
+   head: the other classes' banks are not rewritten), and its
    separability against the enrolled classes of its coarse category is reported
    (`separability_report`).
 
@@ -53,6 +54,7 @@ from perception.benchmark import layout as L
 from perception.benchmark.metrics import separability
 from perception.errors import InventoryError, PerceptionError
 from perception.frames import CameraError, CameraTimeout, Detection, RGBDFrame
+from perception.preprocess import photometric_jitter
 from perception.recognizer import Recognizer
 
 D455_MIN_Z_M = 0.52            # the D455's Min-Z at 1280 x 720 (sim/d455.py): no depth nearer
@@ -75,7 +77,9 @@ class TeachRefused(RuntimeError):
 
 @dataclass(frozen=True)
 class TeachParams:
-    """The view set and the mask gates (see the module docstring). Angles in degrees, m."""
+    """The view set and the mask gates (see the module docstring); lamp_copies: each accepted view
+    also joins the support pool under that many other lamps (perception.preprocess.
+    photometric_jitter, drawn from `seed`), not the size profile. Angles in degrees, m."""
 
     azimuths: int = 8
     elevations_deg: tuple[float, ...] = (80.0, 65.0, 50.0)
@@ -85,6 +89,8 @@ class TeachParams:
     min_views: int = 8
     match_tol_m: float = 0.025
     area_ratio: float = 2.0
+    lamp_copies: int = 2
+    seed: int = 0
 
     def __post_init__(self) -> None:
         if self.distance_m < D455_MIN_Z_M + PART_HEIGHT_SPARE_M:
@@ -287,13 +293,16 @@ def contact_sheet(captures: Sequence[Capture], path: Path, columns: int = 6, thu
 
 def separability_report(recognizer: Recognizer, name: str) -> dict:
     """How the enrolled class `name` stands against the other classes of its coarse category:
-    per class the appearance separability S(name -> other) over name's support views and the
+    per class the appearance separability S(name -> other) over name's support views (not their
+    lamp copies) and the
     size distance (largest over the two log-extents of |mu difference| / combined sigma); the
     closest class by each, and `indistinguishable`: the classes below both APPEARANCE_S_MIN and
     SIZE_Z_MIN (None for a class without a size profile counts as no size evidence: close)."""
     inv = recognizer.inventory
     coarse = inv.coarse_of(name)
-    own_bank = inv.bank(name).embeddings
+    bank = inv.bank(name)
+    # the views themselves: a view's lamp copies are near-duplicates of it, not other views
+    own_bank = bank.embeddings[~np.char.endswith(bank.sources.astype(str), "-lamp")]
     sim = own_bank @ own_bank.T
     np.fill_diagonal(sim, -np.inf)
     own = sim.max(axis=1) if len(own_bank) > 1 else np.ones(len(own_bank))
@@ -546,11 +555,18 @@ class TeachRoutine(CellRunner):
         ok = [c for c in r.captures if c.accepted]
         rec = self.dev.recognizer
         frames, masks = [c.frame for c in ok], [c.mask for c in ok]
-        provenance = {"captures": r.captures_dir, "faces": r.faces, "views": len(ok)}
+        # each view under other lamps too (the benchmark onboarding's photometric copies): one
+        # lamp at teaching must not leave the class unrecognisable when the cell's light changes
+        rng = np.random.default_rng([self.params.seed, 15])
+        lamps = [(photometric_jitter(f.rgb, rng), m) for f, m in zip(frames, masks)
+                 for _ in range(self.params.lamp_copies)]
+        provenance = {"captures": r.captures_dir, "faces": r.faces, "views": len(ok),
+                      "lamp_copies": self.params.lamp_copies}
         replacing = self.replace and self.name in rec.class_names
         target = f"{self.name}.teach-new" if replacing else self.name
         try:
-            report = rec.enroll(target, self.coarse, frames, masks, source="teach", provenance=provenance)
+            report = rec.enroll(target, self.coarse, frames, masks, source="teach", provenance=provenance,
+                                appearance_only=lamps)
         except InventoryError as err:
             raise TeachRefused(f"{self.name} could not be enrolled: {err}") from err
         if replacing:

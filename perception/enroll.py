@@ -40,8 +40,13 @@ def measure_views(frames: Sequence[RGBDFrame], masks: Sequence[np.ndarray],
 def enroll_class(inventory: Inventory, embedder: Embedder, name: str, coarse: str,
                  frames: Sequence[RGBDFrame], masks: Sequence[np.ndarray], source: str = "enroll",
                  measure_params: MeasureParams = MeasureParams(), require_size: bool = True,
-                 provenance: dict | None = None) -> EnrollmentReport:
+                 provenance: dict | None = None,
+                 appearance_only: Sequence[tuple[np.ndarray, np.ndarray]] = ()) -> EnrollmentReport:
     """Enroll `name` (coarse category `coarse`) from frames[i] with part mask masks[i].
+
+    appearance_only: more (rgb H x W x 3 uint8, bool mask) views that join the support pool
+    (tagged `source`-lamp) but not the size profile: the same views under other lamps, whose
+    depth is the originals' and would count each measurement twice.
 
     Raises InventoryError if the embedder is not the inventory's backbone/head, if the lists
     differ in length or are empty, or (require_size) if no view gives a reliable measurement;
@@ -56,6 +61,7 @@ def enroll_class(inventory: Inventory, embedder: Embedder, name: str, coarse: st
         raise InventoryError("the embedder's head is not this inventory's head; load it with "
                              "Recognizer.load(inventory_dir) and enroll through it")
     emb = np.concatenate([embedder.embed_masks(f.rgb, [m]) for f, m in zip(frames, masks)])
+    extra = [embedder.embed_masks(rgb, [m]) for rgb, m in appearance_only]
     meas = measure_views(frames, masks, measure_params)
     reliable = [m for m in meas if m.reliable]
     reasons = tuple(m.reason for m in meas if not m.reliable)
@@ -66,7 +72,7 @@ def enroll_class(inventory: Inventory, embedder: Embedder, name: str, coarse: st
                              "capture views with valid depth on the part, or pass require_size=False")
     else:
         profile = None
-    bank = SupportBank(emb, np.array([source] * len(emb)))
+    bank = SupportBank(np.concatenate([emb, *extra]), np.array([source] * len(emb) + [f"{source}-lamp"] * len(extra)))
     inventory.add_class(name, coarse, bank, profile,
                         dict(provenance or {}, views=len(frames), reliable_sizes=len(reliable), source=source))
-    return EnrollmentReport(name, len(emb), len(reliable), profile, reasons)
+    return EnrollmentReport(name, len(bank), len(reliable), profile, reasons)

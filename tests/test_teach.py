@@ -82,7 +82,7 @@ def test_teach_sim_flips_the_part_enrolls_it_and_saves_what_enroll_images_reads(
     result = teach_in_sim("gear_a", "gear_taught", "gear", rec, tmp_path / "views", SMALL, on_view=lambda c: None)
     assert result.status == "enrolled", result.reason
     assert result.faces == 2 and {c.view.face for c in result.captures} == {0, 1}
-    assert result.n_support == result.accepted >= 6 and result.n_reliable > 0
+    assert result.n_support == 3 * result.accepted and result.accepted >= 6 and result.n_reliable == result.accepted
     after = digest(inv / "banks")
     assert {k: after[k] for k in before} == before                  # other classes' banks untouched
     assert set(after) - set(before) == {"gear_taught.npz"}
@@ -111,9 +111,12 @@ def test_teach_sim_flips_the_part_enrolls_it_and_saves_what_enroll_images_reads(
     Recognizer.load(inv2).remove("gear_a")
     assert main(["enroll", "--inventory", str(inv2), "--name", "gear_taught", "--coarse", "gear",
                  "--images", str(tmp_path / "views")]) == 0
-    a = Recognizer.load(inv).inventory.bank("gear_taught").embeddings
+    taught = Recognizer.load(inv).inventory.bank("gear_taught")
+    assert sorted(set(taught.sources)) == ["teach", "teach-lamp"]             # each view also under 2 other lamps
+    a = taught.embeddings[taught.sources == "teach"]
     b = Recognizer.load(inv2).inventory.bank("gear_taught").embeddings
     assert np.allclose(a, b, atol=1e-5)
+    assert Recognizer.load(inv).inventory.size_profile("gear_taught").n == result.accepted   # sizes: the views only
 
 
 def test_teach_cli_prints_separability_and_refuses_an_existing_name_unless_replace(inventory, tmp_path, capsys):
@@ -138,7 +141,7 @@ def test_teach_cli_prints_separability_and_refuses_an_existing_name_unless_repla
     out = capsys.readouterr().out
     assert "enrolled screw_h" in out and "closest by appearance" in out and "closest by size" in out
     summary = json.loads(report.read_text())
-    assert summary["status"] == "enrolled" and summary["n_support"] == summary["views_accepted"] >= 3
+    assert summary["status"] == "enrolled" and summary["n_support"] == 3 * summary["views_accepted"] >= 9
     assert {k: v for k, v in digest(inventory / "banks").items() if k != "screw_h.npz"} == others
     assert Recognizer.load(inventory).inventory.bank("screw_h").sources[0] == "teach"
 

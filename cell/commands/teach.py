@@ -149,8 +149,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"contact sheet: {result.contact_sheet}")
     write_report(args.report, summary)
     if result.status == "enrolled":
-        print(f"enrolled {name}: {result.n_support} views, {result.n_reliable} reliable sizes -> {args.inventory} "
-              f"({wall:.0f} s)")
+        print(f"enrolled {name}: {result.accepted} views ({result.n_support} support rows with their lamp copies), "
+              f"{result.n_reliable} reliable sizes -> {args.inventory} ({wall:.0f} s)")
         for line in separability_lines(result.separability, name):
             print(line)
         return 0
