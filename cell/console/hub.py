@@ -98,10 +98,11 @@ class ConsoleHub:
         self.changed()
 
     # ------------------------------------------------------------------ pushers
-    def changed(self) -> None:
-        """Wake every waiting pusher (thread-safe, returns at once)."""
+    def changed(self, state: bool = True) -> None:
+        """Wake every waiting pusher (thread-safe, returns at once); `state`: the state changed
+        (its version moves on), not only an image."""
         with self._lock:
-            self._version += 1
+            self._version += bool(state)
             waiters = list(self._waiters)
         for loop, event in waiters:
             try:
@@ -119,6 +120,7 @@ class ConsoleHub:
 
     @property
     def version(self) -> int:
+        """The state's version: it moves on with every change but a new image (those have their seq)."""
         with self._lock:
             return self._version
 
@@ -132,7 +134,7 @@ class ConsoleHub:
         with self._lock:
             seq = self._images[channel].seq + 1 if channel in self._images else 1
             self._images[channel] = Image(channel, jpeg, seq, t, width, height)
-        self.changed()
+        self.changed(state=channel == "decision")      # a decision comes with its recognitions' rows
 
     def image(self, channel: str) -> Image | None:
         with self._lock:

@@ -56,15 +56,12 @@ function render(s) {
   rows("recognitions", s.recognitions, (r) => [r.index, r.class, fmt(r.posterior, 2), fmt(r.margin, 3),
     (r.highlight ? `${r.role}; ` : "") + (r.sure ? "sure" : `not sure: ${r.why_not}`) + (r.fused ? " (+size)" : ""),
     r.size, r.true_class || "-"], (r) => r.highlight ? "target" : (r.sure ? "" : "notsure"));
-  for (const ch of CHANNELS) {
-    const im = (s.images || {})[ch];
-    $(`${ch}-info`).textContent = im ? `#${im.seq} ${im.width}×${im.height} at ${time(im.t)}` : "(none yet)";
-  }
 }
 
 function showImage(buf) {
   const ch = CHANNELS[new Uint8Array(buf, 0, 1)[0]];
   window.consoleStats.images[ch] += 1;
+  $(ch).onload = () => { $(`${ch}-info`).textContent = `#${window.consoleStats.images[ch]} received, ${$(ch).naturalWidth}×${$(ch).naturalHeight} at ${new Date().toLocaleTimeString()}`; };
   const url = URL.createObjectURL(new Blob([buf.slice(1)], { type: "image/jpeg" }));
   $(ch).src = url;
   if (urls[ch]) URL.revokeObjectURL(urls[ch]);
