@@ -15,7 +15,7 @@ from perception import Recognizer
 from perception.errors import InventoryError
 
 CLASSES = (LiveClass("nut_a", "nut", "nut_a"), LiveClass("screw_h", "screw", "screw_h"))
-PARAMS = LiveOnboardParams(teach=TeachParams(azimuths=5, elevations_deg=(80.0,), min_views_per_face=3, min_views=3,
+PARAMS = LiveOnboardParams(teach=TeachParams(azimuths=4, elevations_deg=(80.0,), min_views_per_face=3, min_views=3,
                                              max_faces=1),
                            holdout_every=3, k=3, rendered_elevations_deg=(45.0,), rendered_azimuths=4,
                            rendered_size_px=64, rendered_per_class=4, episodes=20)

@@ -287,3 +287,16 @@ def test_teach_into_a_new_inventory_creates_it_like_the_shipped_one(tmp_path, ca
         assert manifest[key] == shipped[key]
     assert main(["teach", "--sim", "nut_a", "--inventory", str(tmp_path / "v")]) == 2   # a folder, not an inventory
     assert "holds no inventory" in capsys.readouterr().err
+
+
+def test_the_teach_acceptance_seeds_are_held_out_from_every_other_set():
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+    import seeds
+
+    ours = [seeds.TEACH_DEPLOY_SEEDS, seeds.SPENT_TEACH_DEPLOY_SEEDS, seeds.ONBOARD_LIVE_DEPLOY_SEEDS]
+    others = set(seeds.TUNE_DEPLOY_SEEDS + seeds.REPORT_DEPLOY_SEEDS + seeds.SPENT_DEPLOY_SEEDS + seeds.ARMS_DEPLOY_SEEDS
+                 + seeds.THROUGHPUT_DEPLOY_SEEDS)
+    for k, a in enumerate(ours):
+        assert len(a) >= 10 and not set(a) & others
+        for b in ours[k + 1:]:
+            assert not set(a) & set(b)
