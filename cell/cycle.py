@@ -591,7 +591,7 @@ class CellRunner:
 
     def _transit(self) -> str:
         """Throughput: move to above the target (the first of PLAN's checked moves)."""
-        self._cycle.executions["transit"] = self._execute(self._cycle.plans["transit"])
+        self._keep("transit", self._execute(self._cycle.plans["transit"]))
         return "ok"
 
     def _recheck(self) -> str:
@@ -631,7 +631,7 @@ class CellRunner:
 
     def _hover(self) -> str:
         c = self._cycle
-        c.executions["hover"] = self._execute(c.plans["hover"])
+        self._keep("hover", self._execute(c.plans["hover"]))
         if self.dev.truth is not None:
             c.truth = self.dev.truth.identify(c.target_frame, c.target.recognition.mask)
             if c.truth is not None:
@@ -642,8 +642,7 @@ class CellRunner:
     def _retreat(self) -> str:
         """Throughput: back up to above the pointed part; its cycle ends, the next part of the same
         capture follows (SELECT), or EXIT when the policy is satisfied."""
-        c = self._cycle
-        c.executions["retreat"] = self._execute(c.plans["retreat"])
+        self._keep("retreat", self._execute(self._cycle.plans["retreat"]))
         return self._pointed_at()
 
     def _exit(self) -> str:
@@ -651,11 +650,20 @@ class CellRunner:
         c = self._cycle
         report = self._move_joint(self.cfg.home_q, "exit", self.cfg.speed_fraction)
         if report is not None:
-            c.executions["exit"] = report
+            self._keep("exit", report)
         if self._finishing:
             c.outcome, c.ended = "exit", True
             return "finished"
         return "ok"
+
+    def _keep(self, name: str, report: ExecutionReport) -> None:
+        """Keep an executed move in this cycle's record under `name` (a move repeated in the cycle, as
+        after a failed re-check, under name#2, ...), so the cycle's motion time counts every one."""
+        executions, key, n = self._cycle.executions, name, 1
+        while key in executions:
+            n += 1
+            key = f"{name}#{n}"
+        executions[key] = report
 
     def _pointed_at(self) -> str:
         """Score the pointing just ended (simulation: identified / wrong, and the operator takes the

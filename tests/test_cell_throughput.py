@@ -12,7 +12,7 @@ from cell.cycle import CellRunner
 from cell.records import RunRecorder, new_run_dir
 from cell.sim_cell import GroundTruth, build_sim_scene, sim_devices
 from cell.sim_enroll import enroll_from_simulation
-from cell.states import TRANSITIONS, State
+from cell.states import MOVING, TRANSITIONS, State
 from sim.d455 import TRUE_T_FLANGE_CAM
 
 ENROLLED = ("nut_f", "nut_g", "screw_e", "screw_f", "screw_g", "screw_h")
@@ -154,6 +154,10 @@ def test_a_part_moved_between_pointings_is_caught_before_its_pointing(tmp_path, 
     assert second["rechecks"][0]["unchanged"] is False and "changed" in second["rechecks"][0]["why"]
     assert [s for s, _ in events[6:8]] == ["CAPTURE", "CLASSIFY"]
     assert second["capture_cycle"] == 2
+    # the cycle's time counts every move it made: the refused transit and the way home included
+    for c in cycles:     # (each move's record leaves out the arm's ~20 ms of settling at its end)
+        moves = [s["t_sim_s"] for s in c["states"] if State(s["state"]) in MOVING and s["t_sim_s"] > 0]
+        assert 0.0 <= sum(moves) - c["motion_time_s"] <= 0.03 * len(moves)
     # both moved parts are then pointed at where they lie now, within the pointing tolerance
     assert summary["identified"] == 3 and summary["wrong"] == 0 and summary["missed"] == 0
     assert summary["pointing_error_mm_max"] <= 3.0 and summary["limit_violations"] == 0
@@ -172,3 +176,32 @@ def test_a_part_its_recheck_cannot_confirm_is_pointed_at_on_a_fresh_capture_not_
         assert "pointed_anyway" not in c["rechecks"][0] and "pointed_anyway" in c["rechecks"][1]
         assert c["capture_cycle"] == c["cycle"]
     assert not scene.present()
+
+
+def test_a_recorded_run_writes_one_frame_per_tenth_of_a_second_of_motion(tmp_path, recognizer):
+    import cv2
+
+    from cell.video import SceneRecorder
+
+    scene = build_sim_scene(["nut_g"], 7, CONFIG)
+    devices, arm, _ = sim_devices(scene, CONFIG, recognizer, TRUE_T_FLANGE_CAM, seed=7)
+    runner = CellRunner(devices, CONFIG, RunRecorder(new_run_dir(tmp_path, "video")), log=lambda _m: None)
+    video = SceneRecorder(tmp_path / "run.mp4")
+    video.attach(scene.world, runner, arm)
+    t0 = scene.world.data.time
+    try:
+        summary = runner.run()
+    finally:
+        video.close()
+    assert summary["identified"] == 1 and summary["limit_violations"] == 0
+    motion_s = scene.world.data.time - t0
+    assert abs(video.frames - motion_s * video.fps) <= 3 + 0.05 * motion_s * video.fps
+    reader = cv2.VideoCapture(str(tmp_path / "run.mp4"))
+    frames = []
+    while True:
+        ok, img = reader.read()
+        if not ok:
+            break
+        frames.append(img)
+    assert len(frames) == video.frames and frames[0].shape == (720, 1280, 3)
+    assert np.abs(frames[0].astype(int) - frames[len(frames) // 2].astype(int)).mean() > 1.0   # the arm moved
