@@ -16,7 +16,8 @@ Every servoJ call's start is timed on the streaming thread (perf_counter); the p
 |t[i+1] - t[i] - 2 ms| within each plan (the gaps between plans are not periods). Printed per
 condition, median over runs: p50 / p99 / max period error and its standard deviation (ms), and
 for the console: the images per second the browser received on each channel and the delay from
-each transition of the cell to the page (JavaScript, same machine's clock).
+each transition of the cell to the page (JavaScript, same machine's clock), and how long the
+console's observer calls took on the runner's thread (all the console ever does there).
 
     python bench/bench_console.py [--runs 3] [--out bench/reports/console.md]
     python bench/bench_console.py --screenshot bench/figures/console.png     # the README's picture
@@ -46,6 +47,15 @@ def _period_errors_ms(calls: list[tuple[float, float]], dt: float) -> np.ndarray
     return np.abs(periods[periods < 10 * dt] - dt) * 1e3
 
 
+def _timed(observe, durations: list[float]):
+    """`observe` (a runner observer) timing each call on the runner's thread into `durations` (s)."""
+    def timed(kind: str, payload: dict) -> None:
+        t = time.perf_counter()
+        observe(kind, payload)
+        durations.append(time.perf_counter() - t)
+    return timed
+
+
 def one_run(condition: str, tmp: Path) -> dict:
     """One cycle through the loopback controller in `condition`; its statistics."""
     from cell.artifacts import load_recognizer
@@ -73,12 +83,14 @@ def one_run(condition: str, tmp: Path) -> dict:
     runner.observers.append(time_servoj)
     console = browser = stalled = None
     out: dict = {}
+    hook_s: list[float] = []
     try:
         if condition != "no console":
             from websockets.sync.client import connect
 
             console = Console(recognizer=runner.dev.recognizer, truth=devices.truth, port=0).start()
             console.attach(runner)
+            runner.observers[-2:] = [_timed(o, hook_s) for o in runner.observers[-2:]]   # the console's two
             console.show_live(SimLiveView(scene.world, console.hub, caption=console.hub.caption))
             browser = headless_chromium(tmp / f"profile-{time.monotonic_ns()}")
             browser.get(console.url)
@@ -100,7 +112,8 @@ def one_run(condition: str, tmp: Path) -> dict:
             out.update(live_fps=stats["images"]["live"] / wall, decision_images=float(stats["images"]["decision"]),
                        latency_p50_ms=1e3 * float(np.median(stats["latencies"])),
                        latency_max_ms=1e3 * float(np.max(stats["latencies"])),
-                       live_published_fps=console.live.frames / wall)
+                       live_published_fps=console.live.frames / wall,
+                       hook_p99_us=1e6 * float(np.percentile(hook_s, 99)), hook_max_us=1e6 * float(np.max(hook_s)))
     finally:
         if stalled is not None:
             stalled.__exit__(None, None, None)
@@ -146,7 +159,9 @@ def report(med: dict[str, dict[str, float]], runs: int) -> str:
                        ("live_published_fps", "live images published (/s)"),
                        ("decision_images", "decision images received"),
                        ("latency_p50_ms", "transition -> page p50 (ms)"),
-                       ("latency_max_ms", "transition -> page max (ms)")):
+                       ("latency_max_ms", "transition -> page max (ms)"),
+                       ("hook_p99_us", "console's observers on the runner's thread p99 (us)"),
+                       ("hook_max_us", "console's observers on the runner's thread max (us)")):
         lines.append(f"| {label} | " + " | ".join(f"{med[c][key]:.1f}" if key in med[c] else "-" for c in CONDITIONS)
                      + " |")
     return "\n".join(lines)
