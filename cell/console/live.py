@@ -57,7 +57,7 @@ class SimLiveView:
         shared = np.ndarray(qpos.shape, dtype=qpos.dtype, buffer=shm.buf)
         ctx = mp.get_context("spawn")
         ours, theirs = ctx.Pipe()
-        child = ctx.Process(target=_render_process, args=(self.world.spec, self.camera, shm.name, theirs),
+        child = ctx.Process(target=_render_process, args=(self.world.spec, self.camera, shm.name, theirs, RENDER_NICE),
                             name="console-live-render", daemon=True)
         try:
             child.start()
@@ -98,16 +98,17 @@ class SimLiveView:
         self._thread.join(timeout=10.0)
 
 
-def _render_process(spec, camera: str, shm_name: str, conn) -> None:
-    """The child: its own SimWorld from `spec`; per request (the caption; None ends it) render the
-    camera at the joints in shared memory and send back the JPEG."""
+def _render_process(spec, camera: str, shm_name: str, conn, nice: int) -> None:
+    """The child, at `nice` (a Linux nice increment): its own SimWorld from `spec`; per request
+    (the caption; None ends it) render the camera at the joints in shared memory and send back
+    the JPEG."""
     import cv2
     import mujoco
 
     from cell.annotation import FONT, draw_text_block, text_style
     from cell.console.hub import encode_jpeg
 
-    os.nice(RENDER_NICE)
+    os.nice(nice)
     world = SimWorld(spec)
     world.model.vis.quality.offsamples = 0        # a preview: no multisampling (before the GL context)
     shm = shared_memory.SharedMemory(name=shm_name)
