@@ -114,6 +114,12 @@ class ConsoleHub:
         with self._lock:
             self._waiters.append((loop, event))
 
+    @property
+    def watchers(self) -> int:
+        """How many pages are connected now."""
+        with self._lock:
+            return len(self._waiters)
+
     def unsubscribe(self, event: asyncio.Event) -> None:
         with self._lock:
             self._waiters = [(lp, ev) for lp, ev in self._waiters if ev is not event]

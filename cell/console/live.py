@@ -11,7 +11,7 @@ a thread of the console copies the world's joint positions (`qpos`, one read of 
 runner steps, never a call into the runner's MjData) into shared memory `fps` times a second and
 asks for a frame; the child runs the kinematics on them, renders the wrist D455 (or any named
 camera), draws the caption (the cell's state) and sends back the JPEG, which the thread publishes
-on the hub's "live" channel. A torn copy (read while a physics step writes) can only misplace one
+on the hub's "live" channel; while no page is open it renders nothing. A torn copy (read while a physics step writes) can only misplace one
 frame by one step; a frame the child has not finished is simply not waited for.
 """
 from __future__ import annotations
@@ -67,6 +67,9 @@ class SimLiveView:
             period = 1.0 / self.fps
             next_t = time.monotonic()
             while not self._stop.is_set():
+                if not self.hub.watchers:                 # no page open: render nothing
+                    self._stop.wait(period)
+                    continue
                 shared[:] = qpos                          # one copy of the runner's joints
                 t_seen = time.time()
                 ours.send(self.caption())
