@@ -144,7 +144,7 @@ def test_record_says_it_is_slower_shows_progress_and_where_the_video_went(record
     assert rc == 0
     assert lines[0].startswith("arm ur5e serial 20235500001; calibration ")
     assert lines[1] == (f"recording {video}: rendering the scene camera every 1/15 s of simulated motion makes the "
-                        "run about 6x slower (a progress line follows each scene)")
+                        "run about 3x slower (a progress line follows each scene)")
     assert lines[2] == "scene 1/1 (seed 0): nut_a"
     [done] = [line for line in lines if line.startswith("scene 1/1 done in ")]
     assert done.endswith("(wall): identified 1/1, wrong 0, not sure 0, missed 0; 10 video frames so far")

@@ -11,9 +11,10 @@ from cell.console.options import add_console_options, check_console_options
 from cell.policies import class_policy_names, policies_help, policy_names, selection_policy
 from motion.executed import KINDS
 
-# wall time with --record / without, measured on `caliper-cell sim --parts nut_a,screw_h` (2 shared
-# cores, EGL): 61 s / 11 s
-RECORD_SLOWDOWN = 6
+# wall time with --record / without (cell/video.py renders off the control loop, 10 fps): 27.3 s / 10.1 s
+# on held-out scene 9000, throughput cycle at speed 1.0 (bench/bench_cell.py --record-cost, 2 shared
+# cores, EGL, load average ~10; bench/reports/throughput.md)
+RECORD_SLOWDOWN = 3
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -59,7 +60,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--request", default=None,
                    help=f"class to point at with --policy {' or '.join(class_policy_names())}")
     p.add_argument("--record", type=Path, default=None,
-                   help="write an MP4 from the scene camera with annotations (renders a frame every 1/15 s of "
+                   help="write an MP4 from the scene camera with annotations (renders a frame every 1/10 s of "
                         f"simulated motion: the run takes about {RECORD_SLOWDOWN}x as long)")
     p.add_argument("--runs-dir", type=Path, default=Path("runs"), help="where run directories go (default runs/)")
     p.add_argument("--report", type=Path, default=None, help="write the JSON summary here too")
