@@ -5,7 +5,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from cell.console.options import add_console_options, check_console_options
+from cell.console.options import ConsoleStartError, add_console_options, check_console_options, start_console
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -95,19 +95,13 @@ def run(args: argparse.Namespace) -> int:
         arm.close()
         camera.stop()
         return 2
-    console = None
-    if args.console:
-        from cell.console.server import Console, ConsoleStartError
-
-        try:
-            console = Console(recognizer=recognizer, host=args.console_host, port=args.port,
-                              info={"command": "run", "arm": config.robot_model}).start()
-        except ConsoleStartError as err:
-            print(f"caliper-cell run: {err}", file=sys.stderr)
-            arm.close()
-            camera.stop()
-            return 2
-        print(console.banner())
+    try:
+        console = start_console(args, recognizer, "run", config.robot_model)
+    except ConsoleStartError as err:
+        print(f"caliper-cell run: {err}", file=sys.stderr)
+        arm.close()
+        camera.stop()
+        return 2
     # with a console, its "recovery done" (or stop) answers a fault instead of the terminal
     devices = CellDevices(arm=arm, camera=camera, recognizer=recognizer, T_flange_cam=calibration.T_flange_cam,
                           model=model, checker=checker,

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cell.console.options import add_console_options, check_console_options
+from cell.console.options import ConsoleStartError, add_console_options, check_console_options, start_console
 from cell.policies import class_policy_names, policies_help, policy_names, selection_policy
 from motion.executed import KINDS
 
@@ -138,16 +138,11 @@ def run(args: argparse.Namespace) -> int:
     summaries = []
     controller = console = None
     try:
-        if args.console:
-            from cell.console.server import Console, ConsoleStartError
-
-            try:
-                console = Console(recognizer=recognizer, host=args.console_host, port=args.port,
-                                  info={"command": "sim", "arm": config.robot_model}).start()
-            except ConsoleStartError as err:
-                print(f"caliper-cell sim: {err}", file=sys.stderr)
-                return 2
-            print(console.banner())
+        try:
+            console = start_console(args, recognizer, "sim", config.robot_model)
+        except ConsoleStartError as err:
+            print(f"caliper-cell sim: {err}", file=sys.stderr)
+            return 2
         if args.through_rtde:
             from cell.rtde_cell import launch_cell_controller
             from sim.ur_controller import ControllerStartError

@@ -20,12 +20,8 @@ import time
 from cell.console.app import Guard, create_app
 from cell.console.controls import ConsoleControls
 from cell.console.hub import ConsoleHub
-from cell.console.options import DEFAULT_HOST, DEFAULT_PORT
+from cell.console.options import DEFAULT_HOST, DEFAULT_PORT, ConsoleStartError
 START_TIMEOUT_S = 10.0
-
-
-class ConsoleStartError(RuntimeError):
-    """The console's server could not listen (port taken, address not on this machine)."""
 
 
 def is_loopback(host: str) -> bool:
