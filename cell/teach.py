@@ -495,10 +495,13 @@ class TeachRoutine(CellRunner):
         reachable = self._reachable(views)
         skipped_here = len(views) - len(reachable)
         self.log(f"face {face}: {len(views)} views planned, {skipped_here} unreachable or refused by the checks")
+        if len(views) < prm.min_views_per_face:
+            raise TeachRefused(f"the view set has only {len(views)} views per face (need {prm.min_views_per_face}): "
+                               "ask for more --azimuths or --elevations")
         if len(reachable) < prm.min_views_per_face:
             raise TeachRefused(f"the arm can reach only {len(reachable)} of the {len(views)} views around the part on "
-                               f"face {face} (need {prm.min_views_per_face}): the part lies too near the edge of the "
-                               "workspace; put it nearer the middle of the table")
+                               f"face {face} (need {prm.min_views_per_face}): put the part nearer the middle of the table, or "
+                               "ask for views the arm can take there (steeper --elevations, more --azimuths)")
         taken: list[Capture] = []
         for view, _q in reachable:
             try:

@@ -84,6 +84,11 @@ def test_every_command_runs_from_the_plain_install(plain, tiny_tiers, tiny_inven
     ok("eval", "--endtoend-only", "--tiers", tiers, "--inventory", str(tiny_inventory.root),
        "--out", str(root / "eval"), "--no-progress"); ran.add("eval")
     ok("enroll", "--inventory", str(root / "inventory"), "--sim", "nut_b", "--views", "2"); ran.add("enroll")
+    ok("teach", "--sim", "nut_b", "--inventory", str(root / "taught"), "--azimuths", "6", "--elevations", "80",
+       "--faces", "1", "--min-views", "2", "--captures", str(root / "views")); ran.add("teach")
+    assert (root / "views" / "contact_sheet.png").is_file()
+    ok("capture", "--sim", "--parts", "nut_a", "--seed", "1", "--out", str(root / "captured")); ran.add("capture")
+    assert (root / "captured" / "annotations.json").is_file()
     ok("calibrate", "--print-board", str(root / "board.pdf")); ran.add("calibrate")
     ok("sim-controller", "--idle-timeout", "0.5"); ran.add("sim-controller")
     (root / "bare.toml").write_text("[recognition]\n")

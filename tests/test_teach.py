@@ -185,7 +185,7 @@ def test_a_part_near_the_workspace_edge_skips_views_and_too_few_refuse(inventory
     manifest = (inventory / "manifest.json").read_bytes()
     corner = teach_in_sim("screw_h", "screw_h", "screw", rec, tmp_path / "b", params, xy_m=CORNER,
                           on_view=lambda c: None)
-    assert corner.status == "refused" and "too near the edge" in corner.reason
+    assert corner.status == "refused" and "nearer the middle of the table" in corner.reason
     assert len(corner.views_skipped) > 6 - 4 and corner.captures == []
     assert (inventory / "manifest.json").read_bytes() == manifest
 
