@@ -15,7 +15,8 @@
 4. The inventory is written: per class a bank of its rendered views (at most `rendered_per_class`)
    and captured support views through the new head, and the live size profile of the captured
    support views (the measurement inference uses); fusion (theta, lambda) is calibrated on the
-   held-out views only (perception.fusion.calibrate), never on a view a support pool came from.
+   held-out views only (perception.fusion.calibrate), never on a view a support pool came from,
+   for the posterior the cell gates its sure decisions on (cell.selection), not argmax accuracy.
 """
 from __future__ import annotations
 
@@ -27,13 +28,14 @@ from typing import Callable, Sequence
 import numpy as np
 from tqdm import tqdm
 
+from cell.selection import POSTERIOR_TAU
 from cell.teach import TeachParams, TeachResult
 from perception import DEFAULT_BACKBONE, Embedder, Inventory, Recognizer, make_backbone
 from perception.bank import SupportBank
 from perception.benchmark.dataset import ImageTier
 from perception.errors import InventoryError, PreprocessError
-from perception.benchmark.evaluate import _size_L   # the benchmark's size log-posteriors, one definition
-from perception.fusion import RULE_OUT_Z_DEFAULT, FusionParams, appearance_scores, calibrate
+from perception.fusion import (RULE_OUT_Z_DEFAULT, FusionParams, appearance_scores, calibrate, fuse,
+                               size_log_posteriors, true_class_log_posterior)
 from perception.geometry import measure
 from perception.head import EpisodeConfig, OnnxHead, export_head_onnx, train_head
 from perception.preprocess import make_crop, photometric_jitter
@@ -230,20 +232,24 @@ def onboard_live(classes: Sequence[LiveClass], out: Path, work: Path, teach: Tea
             q_meas.append(measure(f.depth, m, f.intrinsics))
             y.append(i)
     scores = appearance_scores(np.stack(q_emb), pools)
-    L = _size_L(np.array([(m.major_m or np.nan, m.minor_m or np.nan, float(m.reliable)) for m in q_meas]),
-                rec.profiles)
-    cal = calibrate(scores, L, np.array(y))
+    L = size_log_posteriors(np.array([(m.major_m or np.nan, m.minor_m or np.nan, float(m.reliable)) for m in q_meas]),
+                            rec.profiles)
+    y = np.array(y)
+    # the cell acts only on sure decisions (posterior softmax(fused / tau) above a floor): calibrate
+    # on that posterior, not on argmax accuracy (perception.fusion.calibrate says why)
+    cal = calibrate(scores, L, y, objective="log_posterior", tau=POSTERIOR_TAU)
     fusion = FusionParams(cal.params.theta, cal.params.lam, RULE_OUT_Z_DEFAULT)
-    inv.set_fusion(fusion, {"calibrated_on": f"{len(y)} held-out captured views (home views and every "
-                                             f"{params.holdout_every}th view), none in a support pool",
-                            "accuracy_fused": cal.accuracy,
-                            "accuracy_appearance": float(np.mean(np.argmax(scores, axis=1) == np.array(y)))})
-    summary["fusion"] = {"theta": fusion.theta, "lambda": fusion.lam, "n_held_out": len(y),
-                         "held_out_accuracy_fused": cal.accuracy,
-                         "held_out_accuracy_appearance": float(np.mean(np.argmax(scores, axis=1) == np.array(y)))}
+    posterior = np.exp(true_class_log_posterior(fuse(scores, L, fusion)[0], y, POSTERIOR_TAU))
+    fit = {"objective": f"mean log posterior of the true class (tau {POSTERIOR_TAU})",
+           "accuracy_fused": cal.accuracy, "accuracy_appearance": float(np.mean(np.argmax(scores, axis=1) == y)),
+           "posterior_median": float(np.median(posterior)), "posterior_min": float(posterior.min())}
+    inv.set_fusion(fusion, dict(fit, calibrated_on=f"{len(y)} held-out captured views (home views and every "
+                                                   f"{params.holdout_every}th view), none in a support pool"))
+    summary["fusion"] = {"theta": fusion.theta, "lambda": fusion.lam, "n_held_out": len(y), "objective": fit["objective"],
+                         **{f"held_out_{k}": v for k, v in fit.items() if k != "objective"}}
     summary["timing_s"]["inventory"] = time.perf_counter() - t3
     summary["timing_s"]["total"] = time.perf_counter() - t0
     log(f"inventory of {len(classes)} classes -> {out}: fusion theta {fusion.theta:.2f}, lambda {fusion.lam:.4f} "
-        f"(held-out accuracy {cal.accuracy:.1%} with fusion, {summary['fusion']['held_out_accuracy_appearance']:.1%} "
-        f"appearance alone, {len(y)} views)")
+        f"(held-out: accuracy {cal.accuracy:.1%} with fusion, {fit['accuracy_appearance']:.1%} appearance alone, "
+        f"true-class posterior median {fit['posterior_median']:.2f}; {len(y)} views)")
     return Inventory.load(out), summary

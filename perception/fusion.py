@@ -121,6 +121,21 @@ def normalise_log_likelihoods(ell: np.ndarray | None, n_classes: int) -> np.ndar
     return ell - logsumexp(ell)
 
 
+def size_log_posteriors(meas: np.ndarray, profiles: Sequence[SizeProfile]) -> np.ndarray:
+    """(Q, C) L of many detections at once: normalised size log-likelihoods from (Q, 3) rows of
+    [major m, minor m, reliable (0/1)] under each class profile; zero rows where unreliable or
+    not finite (as normalise_log_likelihoods for one measurement)."""
+    meas = np.atleast_2d(np.asarray(meas, dtype=np.float64))
+    L = np.zeros((len(meas), len(profiles)))
+    ok = (meas[:, 2] > 0.5) & np.isfinite(meas[:, 0]) & np.isfinite(meas[:, 1])
+    for c, p in enumerate(profiles):
+        za = (np.log(meas[ok, 0]) - p.mu_a) / p.sigma_a
+        zb = (np.log(meas[ok, 1]) - p.mu_b) / p.sigma_b
+        L[ok, c] = -0.5 * za ** 2 - np.log(p.sigma_a) - 0.5 * zb ** 2 - np.log(p.sigma_b)
+    L[ok] -= logsumexp(L[ok], axis=1, keepdims=True)
+    return L
+
+
 def fuse(scores: np.ndarray, L: np.ndarray, params: FusionParams = FusionParams()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Fused scores (Q, C), margins (Q,) and fired flags (Q,) for appearance scores (Q, C) and
     normalised size log-likelihoods L (Q, C): score = s + lam * [m < theta] * L."""
@@ -174,22 +189,47 @@ def decide(appearance: np.ndarray, profiles: Sequence[SizeProfile | None], measu
 
 @dataclass(frozen=True)
 class Calibration:
-    """Result of `calibrate`: chosen params, their accuracy, and the full (theta x lambda) grid."""
+    """Result of `calibrate`: chosen params, their accuracy, the full (theta x lambda) accuracy
+    grid, and the objective maximised with its grid."""
 
     params: FusionParams
     accuracy: float
     thetas: np.ndarray
     lambdas: np.ndarray
     grid_accuracy: np.ndarray
+    objective: str = "accuracy"
+    grid_objective: np.ndarray | None = None   # the maximised objective over the grid (= grid_accuracy for "accuracy")
+
+
+CALIBRATION_OBJECTIVES = ("accuracy", "log_posterior")
+
+
+def true_class_log_posterior(fused: np.ndarray, labels: np.ndarray, tau: float) -> np.ndarray:
+    """(Q,) log softmax(fused / tau) of each row's true class: the class posterior a cell gates
+    its sure decisions on (cell.selection.posterior), for (Q, C) fused scores."""
+    z = np.atleast_2d(np.asarray(fused, dtype=np.float64)) / tau
+    y = np.asarray(labels).reshape(-1)
+    return z[np.arange(len(y)), y] - logsumexp(z, axis=1)
 
 
 def calibrate(scores: np.ndarray, L: np.ndarray, labels: np.ndarray,
               thetas: np.ndarray | None = None, lambdas: np.ndarray | None = None,
-              prior: FusionParams = FusionParams()) -> Calibration:
-    """Grid search of (theta, lambda) maximising accuracy on labelled detections.
+              prior: FusionParams = FusionParams(), objective: str = "accuracy",
+              tau: float = 0.1) -> Calibration:
+    """Grid search of (theta, lambda) maximising `objective` on labelled detections.
+
+    objective "accuracy": the share of rows whose fused argmax is the label (the paper's).
+    "log_posterior": the mean log posterior softmax(fused / tau) of the label, a proper score
+    that rewards a right decision by how sure it is and punishes a sure wrong one: what a cell
+    that acts only on sure decisions (posterior above a floor) needs. On held-out data that is
+    mostly right anyway, accuracy is set by one or two rows and many settings tie, so it can
+    choose a weight under which the size evidence never makes a look-alike pair sure (issue 15:
+    onboard --live chose lambda 0.002 because one bad-mask view was right only there).
 
     scores, L: (Q, C) appearance scores and normalised size log-likelihoods; labels: (Q,) true
-    class indices. Tie-break among grid points of equal (maximal) accuracy: the one closest to
+    class indices; tau: the posterior's temperature ("log_posterior" only). Calibration.accuracy
+    is the chosen point's accuracy whatever the objective. Tie-break among grid points of equal
+    (maximal) objective: the one closest to
     `prior` (the paper's theta = 0.12, lambda = 0.0173), in grid-normalised units (theta over
     the grid's span, log lambda over its span). Labelled data that cannot tell settings apart
     (e.g. RLI12, which holds no scale-degenerate pair) thus keep the paper's values instead of
@@ -206,20 +246,29 @@ def calibrate(scores: np.ndarray, L: np.ndarray, labels: np.ndarray,
         raise ValueError(f"calibration needs one label per detection, got {len(y)} labels for {len(s)} rows")
     thetas = np.linspace(0.0, 1.0, 51) if thetas is None else np.sort(np.asarray(thetas, dtype=np.float64))
     lambdas = np.geomspace(1e-3, 1.0, 31) if lambdas is None else np.sort(np.asarray(lambdas, dtype=np.float64))
+    if objective not in CALIBRATION_OBJECTIVES:
+        raise ValueError(f"calibration objective {objective!r}: use one of {', '.join(CALIBRATION_OBJECTIVES)}")
+    if not (np.isfinite(tau) and tau > 0):
+        raise ValueError(f"calibration tau must be a positive temperature, got {tau}")
     m = appearance_margin(s)
     acc = np.empty((len(thetas), len(lambdas)))
+    obj = acc if objective == "accuracy" else np.empty_like(acc)
     for i, th in enumerate(thetas):
         fired = (m < th)[:, None]
         for j, lam in enumerate(lambdas):
-            acc[i, j] = np.mean(np.argmax(s + lam * fired * Lm, axis=1) == y)
-    best = acc.max()
-    ties = np.argwhere(acc == best)
+            fused = s + lam * fired * Lm
+            acc[i, j] = np.mean(np.argmax(fused, axis=1) == y)
+            if objective == "log_posterior":
+                obj[i, j] = np.mean(true_class_log_posterior(fused, y, tau))
+    best = obj.max()
+    ties = np.argwhere(obj == best)
     t_span = max(float(thetas[-1] - thetas[0]), 1e-12)
     l_span = max(float(np.log(lambdas[-1] / lambdas[0])), 1e-12)
     dist = (((thetas[ties[:, 0]] - prior.theta) / t_span) ** 2
             + (np.log(lambdas[ties[:, 1]] / prior.lam) / l_span) ** 2)
     i, j = ties[int(np.argmin(dist))]   # first of equals in row-major order: smaller theta, then lambda
-    return Calibration(FusionParams(float(thetas[i]), float(lambdas[j])), float(best), thetas, lambdas, acc)
+    return Calibration(FusionParams(float(thetas[i]), float(lambdas[j])), float(acc[i, j]), thetas, lambdas, acc,
+                       objective, obj)
 
 
 def capture_set(existing_scores: np.ndarray, new_scores: np.ndarray) -> np.ndarray:

@@ -11,8 +11,11 @@ import pytest
 from cell.commands.teach import teach_in_sim
 from cell.onboard_live import LiveClass, LiveOnboardParams, onboard_live, read_class_views
 from cell.teach import TeachParams
+from cell.selection import POSTERIOR_TAU
 from perception import Recognizer
 from perception.errors import InventoryError
+from perception.fusion import appearance_scores, calibrate, size_log_posteriors
+from perception.geometry import measure
 
 CLASSES = (LiveClass("nut_a", "nut", "nut_a"), LiveClass("screw_h", "screw", "screw_h"))
 PARAMS = LiveOnboardParams(teach=TeachParams(azimuths=4, elevations_deg=(80.0,), min_views_per_face=3, min_views=3,
@@ -56,6 +59,7 @@ def test_onboard_live_builds_an_inventory_from_nothing(built):
 def test_fusion_is_calibrated_on_views_no_support_pool_holds(built):
     root, inv, summary, _ = built
     rec = Recognizer.load(root / "inventory")
+    held_all, sizes, labels = [], [], []
     for k, cls in enumerate(CLASSES):
         views = read_class_views(root / "work" / "captures" / cls.name, cls, PARAMS.holdout_every)
         assert len(views.support) >= 2 and len(views.held_out) >= 2      # home view + every 3rd view
@@ -66,6 +70,15 @@ def test_fusion_is_calibrated_on_views_no_support_pool_holds(built):
         assert np.all((support @ bank.T).max(axis=1) > 0.9999)
         assert np.all((held @ bank.T).max(axis=1) < 0.9999)
         assert summary["classes"][cls.name]["n_held_out"] == len(views.held_out)
+        held_all.append(held)
+        sizes += [(ms.major_m or np.nan, ms.minor_m or np.nan, float(ms.reliable))
+                  for ms in (measure(f.depth, m, f.intrinsics) for f, m in views.held_out)]
+        labels += [k] * len(views.held_out)
+    # the fusion is the one whose posterior (the cell's sure gate) fits these views best, not argmax accuracy
+    cal = calibrate(appearance_scores(np.concatenate(held_all), rec.pools), size_log_posteriors(np.array(sizes), rec.profiles),
+                    np.array(labels), objective="log_posterior", tau=POSTERIOR_TAU)
+    assert (rec.fusion.theta, rec.fusion.lam) == (cal.params.theta, cal.params.lam)
+    assert summary["fusion"]["objective"].startswith("mean log posterior")
 
 
 def test_a_second_run_goes_on_from_the_classes_already_taught(built, tmp_path):

@@ -17,7 +17,6 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
-from scipy.special import logsumexp
 from tqdm import tqdm
 
 from perception.bank import SupportBank
@@ -26,7 +25,7 @@ from perception.benchmark.endtoend import score_endtoend
 from perception.benchmark.layout import write_json
 from perception.benchmark.metrics import confusion, interference, mcnemar, separability_matrix
 from perception.benchmark.pipeline import Pipeline
-from perception.fusion import RULE_OUT_Z_DEFAULT, FusionParams, calibrate, fuse
+from perception.fusion import RULE_OUT_Z_DEFAULT, FusionParams, calibrate, fuse, size_log_posteriors
 from perception.head import OnnxHead, l2_normalise
 from perception.inventory import Inventory
 from perception.recognizer import Recognizer
@@ -49,18 +48,6 @@ def _pool_rows(rng: np.random.Generator, rows_per_class: list[np.ndarray], k: in
 
 def _max_scores(q: np.ndarray, bank: np.ndarray, pools: list[np.ndarray]) -> np.ndarray:
     return np.stack([(q @ bank[p].T).max(axis=1) for p in pools], axis=1)
-
-
-def _size_L(meas: np.ndarray, profiles: list[SizeProfile]) -> np.ndarray:
-    """(Q, C) class log-posteriors from (Q, 3) [major, minor, reliable]; zero rows when unreliable."""
-    L = np.zeros((len(meas), len(profiles)))
-    ok = (meas[:, 2] > 0.5) & np.isfinite(meas[:, 0]) & np.isfinite(meas[:, 1])
-    for c, p in enumerate(profiles):
-        za = (np.log(meas[ok, 0]) - p.mu_a) / p.sigma_a
-        zb = (np.log(meas[ok, 1]) - p.mu_b) / p.sigma_b
-        L[ok, c] = -0.5 * za ** 2 - np.log(p.sigma_a) - 0.5 * zb ** 2 - np.log(p.sigma_b)
-    L[ok] -= logsumexp(L[ok], axis=1, keepdims=True)
-    return L
 
 
 @dataclass
@@ -101,9 +88,9 @@ class Evaluation:
         self.onboarding = ob
         self.profiles16 = [ob[c].profile for c in self.training]
         self.profiles18 = self.profiles16 + [self._probe_profile(p) for p in self.probes]
-        self.L16 = _size_L(self.q_meas[self.is_train_q], self.profiles16)
-        self.L18 = _size_L(self.q_meas, self.profiles18)
-        self.L_rli = _size_L(self.l_meas, self.profiles16)
+        self.L16 = size_log_posteriors(self.q_meas[self.is_train_q], self.profiles16)
+        self.L18 = size_log_posteriors(self.q_meas, self.profiles18)
+        self.L_rli = size_log_posteriors(self.l_meas, self.profiles16)
         # bank rows: rendered | real | SI10 stacked into one support matrix per head
         nr, nt = len(fr), len(self.ft)
         self.rows_rendered = [np.flatnonzero(self.cr.labels == c) for c in self.training]
