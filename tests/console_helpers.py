@@ -8,7 +8,6 @@ from dataclasses import dataclass, field, replace
 
 from cell.artifacts import load_recognizer
 from cell.config import CellConfig
-from cell.console.live import SimLiveView
 from cell.console.server import Console
 from cell.cycle import CellRunner
 from cell.records import RunRecorder, new_run_dir
@@ -53,13 +52,13 @@ def start_console_run(tmp_path, parts=("nut_g",), seed=7, host="127.0.0.1", real
     scene = build_sim_scene(list(parts), seed, CONFIG)
     devices, arm, _ = sim_devices(scene, CONFIG, recognizer, TRUE_T_FLANGE_CAM, seed=seed, **device_kwargs)
     arm.realtime = realtime
-    console = Console(recognizer=recognizer, truth=devices.truth, host=host, port=0).start()
+    console = Console(host=host, port=0).start()
     if not simulated:
         devices = replace(devices, simulated=False, confirm=console.controls.confirm_recovery)
     runner = CellRunner(devices, CONFIG, RunRecorder(new_run_dir(tmp_path, "console")), log=lambda _m: None)
     console.attach(runner)
     if live:
-        console.show_live(SimLiveView(scene.world, console.hub, caption=console.hub.caption))
+        console.show_live(scene.world)
     run = ConsoleRun(runner, arm, console, threading.Thread(target=lambda: None))
 
     def cell() -> None:

@@ -139,7 +139,7 @@ def run(args: argparse.Namespace) -> int:
     controller = console = None
     try:
         try:
-            console = start_console(args, recognizer, "sim", config.robot_model)
+            console = start_console(args, "sim", config.robot_model)
         except ConsoleStartError as err:
             print(f"caliper-cell sim: {err}", file=sys.stderr)
             return 2
@@ -204,16 +204,10 @@ def show_on_console(console, runner, scene, arm, through_rtde: bool) -> None:
     simulated arm then moves in real time (a pause is something to see) and is paused through its
     flags; through the loopback controller the arm is the real driver's and the wrist view follows
     the joints the captures place it at."""
-    from cell.console.live import SimLiveView
-
-    if console.live is not None:
-        console.live.stop()
     if not through_rtde:
         arm.realtime = True
-    console.hub.truth = runner.dev.truth
     console.attach(runner)
-    console.show_live(SimLiveView(scene.world, console.hub,
-                                  caption=console.hub.caption))
+    console.show_live(scene.world)
 
 
 def scene_header(k: int, n: int, classes, seed, args: argparse.Namespace) -> str:

@@ -1,9 +1,11 @@
-"""The console's web application (Starlette, served by uvicorn: cell/console/server.py).
+"""The console's web application (Starlette, served by uvicorn in the console's process:
+cell/console/process.py).
 
 Routes: `/` the page and `/static/*` its plain HTML/JS/CSS (package data, no build step);
 `GET /api/state` the page's state as JSON; `GET /api/image/{live|decision}` the newest JPEG of a
 channel; `POST /api/control/{event}` one operator request (start, pause, resume, stop,
-recovered), answered 200 when accepted and 409 with the state machine's reason when refused;
+recovered), sent to the cell, whose controls decide it against the transition table, answered
+200 when accepted and 409 with the state machine's reason when refused;
 `/ws` the pushed updates: a text message with the state (JSON, `"type": "state"`) whenever it
 changes, a binary message per new image (one byte: the channel's index in hub.CHANNELS, then
 the JPEG). Each connection sends only the newest state and image of each channel, so a slow
@@ -26,6 +28,7 @@ from importlib import resources
 from typing import Callable
 
 from starlette.applications import Starlette
+from starlette.concurrency import run_in_threadpool
 from starlette.requests import Request
 from starlette.responses import FileResponse, JSONResponse, Response
 from starlette.routing import Mount, Route, WebSocketRoute
@@ -80,9 +83,10 @@ class Guard:
         return 0, ""
 
 
-def create_app(hub: ConsoleHub, request: Callable[[str], object], guard: Guard) -> Starlette:
-    """The console app over `hub` (what is shown) and `request` (ConsoleControls.request: event ->
-    Reply), guarded by `guard`."""
+def create_app(hub: ConsoleHub, request: Callable[[str], dict], guard: Guard) -> Starlette:
+    """The console app over `hub` (what is shown) and `request` (cell.console.client.CellClient.
+    control: event -> the cell's {"event", "accepted", "reason"}; it waits for the cell, so it runs
+    on a worker thread, never on the event loop), guarded by `guard`."""
 
     def refuse_host(req: Request) -> Response | None:
         why = guard.host_refusal(req.headers.get("host"))
@@ -117,7 +121,7 @@ def create_app(hub: ConsoleHub, request: Callable[[str], object], guard: Guard) 
             return JSONResponse({"event": event, "accepted": False,
                                  "reason": f"no control {event!r}; the controls are {', '.join(OPERATOR_EVENTS)}"},
                                 status_code=404)
-        reply = request(event).to_dict()
+        reply = await run_in_threadpool(request, event)
         return JSONResponse(reply, status_code=200 if reply["accepted"] else 409)
 
     async def stream(ws: WebSocket) -> None:

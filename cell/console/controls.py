@@ -1,5 +1,7 @@
-"""The operator's requests from the console, thread-safe: what the runner reads between states
-(cell.cycle.OperatorControls) and what the arm honours for a pause (motion.arm.PausableArm).
+"""The operator's requests from the console, thread-safe, in the cell's process: what the runner
+reads between states (cell.cycle.OperatorControls) and what the arm honours for a pause
+(motion.arm.PausableArm). The console's process sends each request over the link
+(cell/console/link.py), whose thread calls `request` and sends back the Reply.
 
 Every request is checked against the transition table (cell.states.operator_refusal) in the
 state the runner last reported, then against what is going on (a resume needs a pause, a
@@ -14,7 +16,7 @@ state the runner last reported, then against what is going on (a resume needs a 
   stand-in for the terminal's) returns True; a stop there returns False.
 
 No request touches a device itself: the arm's three methods only set flags its streaming loop
-reads, so the console's threads never call into the controller or the physics.
+reads, so the link's thread never calls into the controller or the physics.
 """
 from __future__ import annotations
 

@@ -1,130 +1,152 @@
-"""The live camera of a simulated cell for the console, rendered in a process of its own.
+"""The live camera of a simulated cell, in the console's process: a relay thread there and a render
+process of its own.
 
 Rendering 1280 x 720 with MuJoCo's software GL as the camera does (4x multisampling, 4096 px
-shadow maps) costs about 0.36 s of CPU a frame on the development machine; in the cell's process
-it would take turns with the streaming thread for the interpreter and the cores. So the live view
-is a preview render (no multisampling, shadows or reflections: about 0.05 s a frame; the cell's
+shadow maps) costs about 0.36 s of CPU a frame on the development machine. So the live view is a
+preview render (no multisampling, shadows or reflections: about 0.05 s a frame; the cell's
 decisions are made, and drawn, on the camera's own full render) made in a child process at a
-lower scheduling priority (`RENDER_NICE`), with its own copy of the world (rebuilt from the
-world's WorldSpec):
-a thread of the console copies the world's joint positions (`qpos`, one read of the arrays the
-runner steps, never a call into the runner's MjData) into shared memory `fps` times a second and
-asks for a frame; the child runs the kinematics on them, renders the wrist D455 (or any named
-camera), draws the caption (the cell's state) and sends back the JPEG, which the thread publishes
-on the hub's "live" channel; while no page is open it renders nothing. A torn copy (read while a physics step writes) can only misplace one
-frame by one step; a frame the child has not finished is simply not waited for.
+lower scheduling priority (`RENDER_NICE`, on top of the console's own), with its own copy of the
+world, built from the WorldSpec of the scene the cell shows (cell.console.link.CellLink.show).
+While a page is open, the relay asks the cell for the joint positions (`qpos`: a copy the cell's
+link thread reads off the arrays the runner steps) `fps` times a second and sends them with the
+caption (the cell's state) to the child, which runs the kinematics, renders the wrist D455 (or
+the camera the cell named), draws the caption and sends back the JPEG; the relay publishes it
+on the hub's "live" channel. A new scene rebuilds the child's world. While no page is open, or
+no scene is shown (hardware), nothing is asked or rendered. A torn copy (read while a physics
+step writes) can only misplace one frame by one step; a frame the child has not finished is
+simply not waited for by anyone but the relay.
 """
 from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import signal
+import sys
 import threading
 import time
-from multiprocessing import shared_memory
-from typing import Callable
 
 import numpy as np
 
-from sim.world import WRIST_CAMERA, SimWorld
+from cell.console.client import CellClient, CellGone
 
 LIVE_FPS = 4.0
-RENDER_NICE = 10           # the render process yields the cores to the cell's (Linux nice increment)
+RENDER_NICE = 5            # the render process yields the cores to the cell's and the server's (nice increment)
 CHILD_START_TIMEOUT_S = 30.0
 
 
-class SimLiveView:
-    """Publishes `world`'s `camera` to `hub` (ConsoleHub.publish_jpeg, channel "live") at up to
-    `fps` frames per wall-clock second at the camera's resolution; `caption()` gives the line
-    drawn on each frame (e.g. the state). `frames`: how many were published."""
+class LiveView:
+    """Publishes the cell's shown scene to `hub` (cell.console.hub.ConsoleHub, channel "live") at
+    up to `fps` frames per wall-clock second at the camera's resolution, with `hub.caption()` on
+    each. `frames`: how many were published."""
 
-    def __init__(self, world: SimWorld, hub, camera: str = WRIST_CAMERA, fps: float = LIVE_FPS,
-                 caption: Callable[[], str] = lambda: ""):
+    def __init__(self, hub, client: CellClient, fps: float = LIVE_FPS):
         if fps <= 0:
             raise ValueError(f"the live view's fps must be positive, got {fps}")
-        self.world, self.hub, self.camera, self.fps, self.caption = world, hub, camera, float(fps), caption
+        self.hub, self.client, self.fps = hub, client, float(fps)
         self.frames = 0
-        self.error: str = ""
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="console:live", daemon=True)
 
-    def start(self) -> "SimLiveView":
+    def start(self) -> "LiveView":
         self._thread.start()
         return self
 
     def _run(self) -> None:
-        qpos = self.world.data.qpos
-        shm = shared_memory.SharedMemory(create=True, size=qpos.nbytes)
-        shared = np.ndarray(qpos.shape, dtype=qpos.dtype, buffer=shm.buf)
         ctx = mp.get_context("spawn")
-        ours, theirs = ctx.Pipe()
-        child = ctx.Process(target=_render_process, args=(self.world.spec, self.camera, shm.name, theirs, RENDER_NICE),
-                            name="console-live-render", daemon=True)
+        ours = child = None                          # the render process, started for the first scene shown
+        period, scene, size = 1.0 / self.fps, 0, (0, 0)
         try:
-            child.start()
-            if not ours.poll(CHILD_START_TIMEOUT_S):
-                raise RuntimeError(f"the live view's render process did not start within {CHILD_START_TIMEOUT_S:g} s")
-            width, height = ours.recv()
-            period = 1.0 / self.fps
             next_t = time.monotonic()
             while not self._stop.is_set():
-                if not self.hub.watchers:                 # no page open: render nothing
+                if not self.hub.watchers or not self.hub.scene:     # no page open, or nothing to show
                     self._stop.wait(period)
                     continue
-                shared[:] = qpos                          # one copy of the runner's joints
+                joints = self.client.call("joints")
                 t_seen = time.time()
-                ours.send(self.caption())
-                while not ours.poll(0.1):                 # a frame in progress: wait for it, not for the cell
-                    if self._stop.is_set() or not child.is_alive():
-                        return
-                jpeg = ours.recv_bytes()
-                self.hub.publish_jpeg("live", jpeg, t_seen, width, height)
+                if joints["qpos"] is None:
+                    self._stop.wait(period)
+                    continue
+                if joints["scene"] != scene:
+                    shown = self.client.call("scene")
+                    if shown["spec"] is None:
+                        continue
+                    if child is None:
+                        ours, theirs = ctx.Pipe()
+                        child = ctx.Process(target=_render_process, args=(theirs, RENDER_NICE),
+                                            name="console-live-render", daemon=True)
+                        child.start()
+                        theirs.close()
+                    ours.send(("scene", shown["spec"], shown["camera"]))
+                    if not self._answer(ours, child, CHILD_START_TIMEOUT_S):
+                        raise RuntimeError(f"the render process did not build the scene within "
+                                           f"{CHILD_START_TIMEOUT_S:g} s")
+                    scene, size = shown["scene"], ours.recv()
+                    continue                          # the joints of the scene now shown, next time round
+                ours.send(("frame", self.hub.caption(), joints["qpos"]))
+                if not self._answer(ours, child):
+                    return
+                self.hub.publish_jpeg("live", ours.recv_bytes(), t_seen, *size)
                 self.frames += 1
                 next_t = max(next_t + period, time.monotonic())
                 self._stop.wait(max(0.0, next_t - time.monotonic()))
-        except (OSError, EOFError, RuntimeError) as err:   # reported on the page's info, never raised into the cell
-            self.error = f"live view stopped: {err}"
+        except CellGone:
+            return                                    # the cell has gone: the process ends with its events
+        except (OSError, EOFError, RuntimeError) as err:
+            print(f"operator console: the live view stopped: {err}", file=sys.stderr)
         finally:
-            try:
-                ours.send(None)
-            except (OSError, BrokenPipeError):
-                pass
-            child.join(timeout=5.0)
-            if child.is_alive():
-                child.terminate()
-            ours.close()
-            del shared
-            shm.close()
-            shm.unlink()
+            if child is not None:
+                try:
+                    ours.send(None)
+                except OSError:
+                    pass
+                child.join(timeout=5.0)
+                if child.is_alive():
+                    child.terminate()
+                ours.close()
+
+    def _answer(self, conn, child, timeout_s: float = float("inf")) -> bool:
+        """Wait (up to timeout_s) for the child's answer; False when stopped or the child died."""
+        deadline = time.monotonic() + timeout_s
+        while not conn.poll(0.1):                    # a frame in progress: wait for it, not for the cell
+            if self._stop.is_set() or not child.is_alive() or time.monotonic() > deadline:
+                return False
+        return True
 
     def stop(self) -> None:
         self._stop.set()
         self._thread.join(timeout=10.0)
 
 
-def _render_process(spec, camera: str, shm_name: str, conn, nice: int) -> None:
-    """The child, at `nice` (a Linux nice increment): its own SimWorld from `spec`; per request
-    (the caption; None ends it) render the camera at the joints in shared memory and send back
-    the JPEG."""
+def _render_process(conn, nice: int) -> None:
+    """The child, at `nice` (a Linux nice increment): per ("scene", spec, camera) its own SimWorld
+    (answered with the camera's (width, height)), per ("frame", caption, qpos) the camera rendered
+    at those joints (answered with the JPEG); None ends it, as does the relay's end closing."""
     import cv2
     import mujoco
 
     from cell.annotation import FONT, draw_text_block, text_style
     from cell.console.hub import encode_jpeg
+    from sim.world import WRIST_CAMERA, SimWorld
 
+    signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C is the cell's: this ends with the console
     os.nice(nice)
-    world = SimWorld(spec)
-    world.model.vis.quality.offsamples = 0        # a preview: no multisampling (before the GL context)
-    shm = shared_memory.SharedMemory(name=shm_name)
-    qpos = np.ndarray(world.data.qpos.shape, dtype=world.data.qpos.dtype, buffer=shm.buf)
-    intr = world.camera_intrinsics(camera)
-    renderer = mujoco.Renderer(world.model, intr.height, intr.width)
-    st = text_style(intr.height)
-    conn.send((intr.width, intr.height))
+    world = renderer = None
     try:
         while True:
-            caption = conn.recv()
-            if caption is None:
+            message = conn.recv()
+            if message is None:
                 return
+            if message[0] == "scene":
+                if renderer is not None:
+                    renderer.close()
+                world, camera = SimWorld(message[1]), message[2] or WRIST_CAMERA
+                world.model.vis.quality.offsamples = 0        # a preview: no multisampling (before the GL context)
+                intr = world.camera_intrinsics(camera)
+                renderer = mujoco.Renderer(world.model, intr.height, intr.width)
+                st = text_style(intr.height)
+                conn.send((intr.width, intr.height))
+                continue
+            _, caption, qpos = message
             world.data.qpos[:] = qpos
             mujoco.mj_kinematics(world.model, world.data)
             mujoco.mj_camlight(world.model, world.data)
@@ -139,6 +161,5 @@ def _render_process(spec, camera: str, shm_name: str, conn, nice: int) -> None:
     except (EOFError, OSError):
         return                                  # the console went away
     finally:
-        renderer.close()
-        del qpos
-        shm.close()
+        if renderer is not None:
+            renderer.close()

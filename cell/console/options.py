@@ -33,14 +33,13 @@ class ConsoleStartError(RuntimeError):
     """The console could not listen (port taken, address not this computer's): the message says which."""
 
 
-def start_console(args: argparse.Namespace, recognizer, command: str, robot_model: str):
-    """The console `args` asks for, listening, its banner printed (None without --console).
-    Raises ConsoleStartError with the cause when it cannot listen."""
+def start_console(args: argparse.Namespace, command: str, robot_model: str):
+    """The console `args` asks for, its process listening, its banner printed (None without
+    --console). Raises ConsoleStartError with the cause when it cannot listen."""
     if not args.console:
         return None
     from cell.console.server import Console
 
-    console = Console(recognizer=recognizer, host=args.console_host, port=args.port,
-                      info={"command": command, "arm": robot_model}).start()
+    console = Console(host=args.console_host, port=args.port, info={"command": command, "arm": robot_model}).start()
     print(console.banner())
     return console
