@@ -62,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
                            calibration_path(config.calibration_file, config.robot_model), cell.calibration)
     print(identity.line())
     try:
-        console = start_console(args, recognizer, "run", config.robot_model)
+        console = start_console(args, "run", config.robot_model)
     except ConsoleStartError as err:
         print(f"caliper-cell run: {err}", file=sys.stderr)
         cell.close()
