@@ -29,6 +29,10 @@ an inventory whose screw_h and screw_i were taught on the simulated cell (`calip
 --sim`), beside the shipped inventory on the same scenes (TEACH_DEPLOY); and with the inventory
 that `caliper-cell onboard --live --sim` builds from nothing (ONBOARD_LIVE_DEPLOY). The teach
 view set and gates (cell/teach.py) were chosen before these seeds were run and are not tuned on them.
+ONBOARD_LIVE round 1 (8100-8109) is spent: its 162/180 (all misses not sure on look-alike pairs)
+led to calibrating onboard --live's fusion on the cell's posterior instead of argmax accuracy
+(perception.fusion.calibrate objective "log_posterior"), chosen and checked on TUNE_DEPLOY scenes
+(1000-1009) only; round 2 (8300-8309) was fixed here before any run on it.
 
 THROUGHPUT_DEPLOY: scene seeds for issue 16's acceptance (the throughput cycle against the
 stop-and-go one, `bench/bench_cell.py --seeds report`: paper part set (S mod 3) + 1 settled with
@@ -47,5 +51,6 @@ SPENT_DEPLOY_SEEDS: tuple[int, ...] = tuple(range(5000, 5030))
 ARMS_DEPLOY_SEEDS: tuple[int, ...] = tuple(range(7000, 7030))
 TEACH_DEPLOY_SEEDS: tuple[int, ...] = tuple(range(8200, 8210))
 SPENT_TEACH_DEPLOY_SEEDS: tuple[int, ...] = tuple(range(8000, 8010))
-ONBOARD_LIVE_DEPLOY_SEEDS: tuple[int, ...] = tuple(range(8100, 8110))
+ONBOARD_LIVE_DEPLOY_SEEDS: tuple[int, ...] = tuple(range(8300, 8310))
+SPENT_ONBOARD_LIVE_DEPLOY_SEEDS: tuple[int, ...] = tuple(range(8100, 8110))
 THROUGHPUT_DEPLOY_SEEDS: tuple[int, ...] = tuple(range(9000, 9020))
