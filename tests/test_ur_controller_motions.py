@@ -57,6 +57,21 @@ def test_servo_follows_queued_setpoints_in_order_and_refuses_jumps():
     assert err.value.protective and "servoJ" in str(err.value)
 
 
+def test_servo_runs_a_setpoint_again_for_its_time_when_none_newer_came():
+    """ur-rtde's script loops servoj(target, t): a setpoint of t = 8 ms that ran out with none
+    newer runs again for 8 ms, so one arriving 2 ms late is taken at the next 8 ms take, not at
+    once (the controller takes setpoints on a fixed grid of their time)."""
+    q0 = np.zeros(6)
+    servo = Servo(q0, QD_MAX)
+    servo.set_target(q0 + 0.004, 0.008, 0.0, 2000.0)          # lookahead 0: no smoothing
+    first = run(servo, q0, 5)                                  # 4 ticks to it; the 5th runs it again
+    np.testing.assert_allclose(first[3:], np.tile(q0 + 0.004, (2, 1)), atol=1e-12)
+    servo.set_target(q0 + 0.008, 0.008, 0.0, 2000.0)           # 2 ms after the take it was due at
+    later = run(servo, first[-1], 8)
+    np.testing.assert_allclose(later[:3], np.tile(q0 + 0.004, (3, 1)), atol=1e-12)   # held to the next take
+    np.testing.assert_allclose(later[3:7, 0], 0.004 + 0.001 * np.arange(1, 5), atol=1e-12)
+
+
 def test_speed_ramps_and_expires_and_stop_decelerates():
     speed = Speed(np.zeros(6), np.zeros(6), QD_MAX)
     speed.set_target(np.full(6, 0.5), a=1.0, time_s=1.0)

@@ -48,6 +48,7 @@ LOOP_STALL_S = 0.05                         # one 2 ms cycle longer than this is
 PROGRAM_START_DELAY_S = 0.05                # a real controller compiles the script first
 LIFETIME_CHECK_S = 0.25
 MAX_CATCH_UP_S = 0.05                       # behind by more than this: resynchronise the clock
+CATCH_UP_YIELD_S = 5e-5                     # a catching-up tick first sleeps this long (s): see run()
 HISTORY_CYCLES = 1000
 SERVO_QUEUE_MAX = 2000                      # servoJ setpoints buffered (4 s at 500 Hz)
 GRAVITY = np.array([0.0, 0.0, 9.81])
@@ -667,6 +668,12 @@ class Controller:
                 elif delay < -MAX_CATCH_UP_S:
                     self.overruns += 1
                     t_next = time.monotonic()
+                else:
+                    # catching up after a stall of this process: let the RTDE threads queue the
+                    # setpoints that arrived meanwhile before the next tick runs (without the
+                    # sleep this thread keeps the GIL for the switch interval, 5 ms, and the
+                    # servo runs out of setpoints a real controller would have had)
+                    time.sleep(CATCH_UP_YIELD_S)
         finally:
             self._announce_program_end()
             self.stop_servers()

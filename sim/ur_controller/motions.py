@@ -162,7 +162,11 @@ class LinearMove(Motion):
 class Servo(Motion):
     """servoJ: each setpoint is reached by linear interpolation over its `time` argument, in the
     order the client sent them (the controller queues every setpoint its RTDE server received, so a
-    stall of the simulation host delays the arm but never skips part of the path). The interpolated
+    stall of the simulation host delays the arm but never skips part of the path). When a
+    setpoint's time has run out and no newer one has come, the same setpoint runs again for its
+    time, as ur-rtde's control script does (`servoj(servo_target, t=servo_time)` in a loop): the
+    controller takes setpoints on a fixed grid of their time, and one that arrives late waits for
+    the grid's next take (at t = one period, as before: the next tick). The interpolated
     target is smoothed by a first-order filter whose time constant is our approximation of UR's
     lookahead/gain semantics, tau = lookahead_time * 100 / gain (s): a longer lookahead smooths (and
     lags) more, a higher gain follows more stiffly. A setpoint that needs more than 1.5x a joint's
@@ -177,6 +181,7 @@ class Servo(Motion):
         self.last_setpoint = np.array(q0, dtype=float)
         self.pending: collections.deque = collections.deque()
         self.remaining = 0.0
+        self.horizon = 0.0             # the running setpoint's time (s); 0 before the first
         self.tau = 0.0
         self.qd_max = qd_max
 
@@ -198,9 +203,13 @@ class Servo(Motion):
         budget = dt
         while budget > 1e-12:
             if self.remaining <= 0.0:
-                if not self.pending:
+                if self.pending:
+                    self.target, self.remaining = self.pending.popleft()
+                    self.horizon = self.remaining
+                elif self.horizon > 0.0:         # none newer: the same setpoint runs again
+                    self.remaining = self.horizon
+                else:
                     break
-                self.target, self.remaining = self.pending.popleft()
             use = min(budget, self.remaining)
             self.q_interp = self.q_interp + (use / self.remaining) * (self.target - self.q_interp)
             self.remaining -= use
