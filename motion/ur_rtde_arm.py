@@ -9,11 +9,14 @@ the controller, so no Python deadline can interrupt them; before constructing, `
 the RTDE port with a socket timeout and asks for the protocol version, so a host that is down,
 refuses, or accepts without speaking RTDE fails fast with the likely causes.
 
-Streaming: one loop thread per `execute` sends one `servoJ` per control period, paced by
-ur-rtde's `initPeriod`/`waitPeriod` (no thread per call); the caller's thread watches it with our
-own deadline, and the controller's RTDE watchdog (armed for the stream) stops the program if the
-host stalls. servoJ ignores the teach pendant's speed slider, so the plan's clock advances by
-dt x the controller's combined speed scaling each period (rate-limited). ur-rtde's servoJ
+Streaming: one loop thread per `execute` runs every control period on one absolute schedule
+(`_Schedule`, ur-rtde's `initPeriod`/`waitPeriod`; no thread per call) and sends one `servoJ`
+setpoint per span of `servo_periods` periods, due on the controller's clock (`_Slots`): the
+controller interpolates each over its span, so a host period that runs late (a Python thread on
+a shared machine) does not leave the arm's target standing still; the caller's thread watches it
+with our own deadline, and the controller's RTDE watchdog (armed for the stream) stops the
+program if the host stalls. servoJ ignores the teach pendant's speed slider, so the plan's clock
+advances by the span x the controller's combined speed scaling each setpoint (rate-limited). ur-rtde's servoJ
 returns False, without raising, whenever the program is not playing (pausing, paused, stopped):
 a refused setpoint or a runtime state other than playing freezes the plan clock at once; after a
 resume the plan is re-anchored at the planned sample nearest the measured joints and its speed
@@ -43,6 +46,7 @@ import struct
 import threading
 import time
 from dataclasses import dataclass
+from datetime import timedelta
 from typing import Any, Callable
 
 import numpy as np
@@ -87,8 +91,15 @@ MAX_SETPOINT_GAP_RAD = 0.05
 is pursued at once, so a gap is a step the arm tries to close within a few periods: issue 13's
 lurch was 0.49 rad. The arm's normal lag behind its stream (servo filter + one RTDE period, about
 speed x 15 ms: 25 mrad at the cell's 1.6 rad/s) stays under it, and it is half the controller's
-0.1 rad following-error protective stop. A setpoint that would exceed it is held back (the plan
-waits for the arm, `catch_up_s`), then the motion aborts (`StreamDiverged`)."""
+0.1 rad following-error protective stop. A streamed setpoint is one servoJ span
+(`SERVO_PERIODS`) beyond the one the arm is pursuing, so the bound is this plus that
+setpoint's own step (at most qd_max x the span). A setpoint that would exceed it is held back
+(the plan waits for the arm, `catch_up_s`), then the motion aborts (`StreamDiverged`)."""
+SERVO_PERIODS = 4
+"""Control periods each streamed setpoint spans (its servoJ `time`, 8 ms at 500 Hz); see
+`_Slots`. The host may then be up to half of it (4 ms) late without the controller's target
+standing still, and the arm moves linearly between setpoints 8 ms apart on the plan: through
+the loopback controller at full speed, tune scene 1000 (see bench/reports/throughput.md)."""
 KICK_WHILE_FROZEN_S = 0.05          # watchdog kick period while a pause holds the plan (s)
 START_TOLERANCE_RAD = 1e-3           # a plan must start this close to getActualQ (rad, any joint)
 FINAL_TOLERANCE_RAD = 1e-3           # after settling, the arm must be this close to the goal (rad)
@@ -254,7 +265,8 @@ class UrRtdeArm:
                  start_tolerance_rad: float = START_TOLERANCE_RAD,
                  final_tolerance_rad: float = FINAL_TOLERANCE_RAD, scaling_ramp_s: float = 1.0,
                  max_pause_s: float = 60.0, catch_up_s: float = 0.5, recovery_timeout_s: float = 10.0,
-                 watchdog_hz: float = WATCHDOG_HZ, rtde_flags: int | None = None,
+                 watchdog_hz: float = WATCHDOG_HZ, servo_periods: int = SERVO_PERIODS,
+                 rtde_flags: int | None = None,
                  operator: Callable[[str], bool] | None = None,
                  backend: UrRtdeBackend | None = None) -> None:
         if series not in CONTROL_PERIOD_S:
@@ -278,6 +290,8 @@ class UrRtdeArm:
             raise ValueError(f"servoJ lookahead_time_s must be in [0.03, 0.2] s, got {lookahead_time_s!r}")
         if not 100.0 <= gain <= 2000.0:
             raise ValueError(f"servoJ gain must be in [100, 2000], got {gain!r}")
+        if not isinstance(servo_periods, int) or not 1 <= servo_periods <= 10:
+            raise ValueError(f"servo_periods must be an int in [1, 10] control periods, got {servo_periods!r}")
         self.host = host
         self.model = model
         self.series = series
@@ -297,6 +311,7 @@ class UrRtdeArm:
         self.catch_up_s = float(catch_up_s)
         self.recovery_timeout_s = float(recovery_timeout_s)
         self.watchdog_hz = float(watchdog_hz)
+        self.servo_periods = servo_periods
         self.rtde_flags = rtde_flags
         self.operator = operator
         self.backend = backend if backend is not None else UrRtdeBackend()
@@ -593,10 +608,11 @@ class UrRtdeArm:
                            f"{self.start_tolerance_rad} rad); re-plan from arm.q()")
         return q_now
 
-    def _validate_command(self, q_cmd: np.ndarray, q_prev: np.ndarray) -> None:
+    def _validate_command(self, q_cmd: np.ndarray, q_prev: np.ndarray, span_s: float | None = None) -> None:
         """q_cmd (6,) rad finite, in the limits, and within the speed limits from q_prev (the last
-        accepted setpoint, or the measured joints for a first setpoint)."""
-        lim, dt = self.limits, self.control_period_s
+        accepted setpoint, or the measured joints for a first setpoint) over span_s (s, the
+        setpoint's servoJ time; default one control period)."""
+        lim, dt = self.limits, span_s or self.control_period_s
         if not np.all(np.isfinite(q_cmd)):
             raise ArmFault(f"setpoint {q_cmd} is not finite; refused")
         out = (q_cmd < lim.q_min) | (q_cmd > lim.q_max)
@@ -889,6 +905,89 @@ class UrRtdeArm:
             time.sleep(period_s)
 
 
+class _Schedule:
+    """The streaming loop's periods on one absolute schedule: period k is due at start + k x dt,
+    on ur-rtde's steady clock (`initPeriod` reads it, `waitPeriod(t)` sleeps until t + dt).
+
+    ur-rtde's own idiom, `waitPeriod(initPeriod())` each period, waits dt from each period's own
+    start, so every period that runs late is lost for good: on this 2-core host the loop then
+    averaged 2.03-2.6 ms a period against the controller's 2.000, and every lost period is a
+    controller tick with no new setpoint, in which the servo target stands still (measured: one
+    such tick at full speed gives the arm 13 acceleration-limit violations). Here a late period
+    shortens the next wait instead, so the setpoints keep the controller's rate. A period that
+    starts more than one period behind its slot re-anchors the schedule at its own start: the
+    missed slots are not made up in a burst (a UR keeps only the newest setpoint, so a burst
+    would be a jump along the plan); the plan's clock advances only per setpoint sent, so a
+    late period never skips part of the plan. `late` counts the periods that started late
+    (their setpoint missed its slot), `resyncs` the re-anchorings."""
+
+    def __init__(self, control: Any, period_s: float) -> None:
+        self.control = control
+        self.period = timedelta(seconds=period_s)
+        self.start: timedelta | None = None       # slot 0, set by the first begin()
+        self.k = 0
+
+    def begin(self) -> None:
+        """At the top of a period: re-anchor if it starts more than one period behind its slot."""
+        now = self.control.initPeriod()
+        if self.start is None:
+            self.start = now
+            return
+        if now - (self.start + self.k * self.period) > self.period:
+            self.start, self.k = now, 0
+
+    def wait(self) -> None:
+        """Sleep until the next period's slot (at once if it has passed)."""
+        self.control.waitPeriod(self.start + self.k * self.period)
+        self.k += 1
+
+
+class _Slots:
+    """When the stream's next setpoint is due, on the controller's clock (s, `getTimestamp`):
+    one setpoint per servoJ span (`UrRtdeArm.servo_periods` control periods).
+
+    ur-rtde's control script runs `servoj(servo_target, t=servo_time, ...)` in a loop: each call
+    moves the arm to the newest setpoint over its time argument, then takes whatever setpoint is
+    newest then (the same one again when none came), so the controller takes setpoints on a
+    fixed grid, one per span. A setpoint of one period (t = dt) must arrive within its 2 ms, or
+    the target stands still for a tick: the arm brakes and re-accelerates (measured through the
+    loopback controller: one such tick at full speed is 13 acceleration-limit violations, and
+    this host's Python loop misses 2 ms deadlines every few hundred periods even when the
+    machine is quiet). With a span of n periods, setpoint j is due at t0 + (j - 1/2) x span + dt
+    (t0: the controller's time read when the first was sent; dt: that reading's age), half-way
+    between the controller's takes of setpoints j - 1 and j: the host may be half a span late
+    or early. Never two within a span (the controller keeps only the newest: two would skip
+    one, a jump along the plan). A setpoint sent after its take missed it: the controller ran
+    the previous one again for a span, so every later slot moves by the spans missed (the plan
+    waits for the host: nothing is made up, nothing skipped). The first setpoint is due at once."""
+
+    def __init__(self, span_s: float, period_s: float) -> None:
+        self.span, self.period = span_s, period_s
+        self.restart()
+
+    def restart(self) -> None:
+        """The next setpoint is a first one (a stream's start, a resume after a pause)."""
+        self.t0: float | None = None
+        self.j = 0
+        self.now = 0.0
+
+    def due(self, t_controller_s: float) -> bool:
+        """Whether the next setpoint is due at controller time t_controller_s (s; it ticks in
+        whole periods, so the comparisons allow half of one)."""
+        self.now = t_controller_s
+        return self.t0 is None or t_controller_s > self.t0 + (self.j - 0.5) * self.span + 0.5 * self.period
+
+    def sent(self) -> None:
+        """The setpoint found due by the last `due` was sent."""
+        if self.t0 is None:
+            self.t0 = self.now
+        else:
+            late = self.now - (self.t0 + self.j * self.span + self.period)   # after its take
+            if late > 0.5 * self.period:
+                self.t0 += (math.floor((late - 0.5 * self.period) / self.span) + 1) * self.span
+        self.j += 1
+
+
 class _Noting:
     """Forwards to a ur-rtde control interface, noting the call in progress on `stream.in_call`
     (named in the error when the streaming loop stalls)."""
@@ -990,16 +1089,19 @@ class _Stream:
     def _stream(self) -> ExecutionReport:
         arm, plan = self.arm, self.plan
         c, r, dt = self.control, arm._receive, arm.control_period_s
-        servo = (0.0, 0.0, dt, arm.lookahead_time_s, arm.gain)
+        span = arm.servo_periods * dt        # a setpoint's servoJ time: the controller's interpolation (s)
+        servo = (0.0, 0.0, span, arm.lookahead_time_s, arm.gain)
         tau, sent, max_err = 0.0, 0, 0.0
         scaling = float(np.clip(r.getSpeedScalingCombined(), 0.0, 1.0))   # the plan starts at rest
         q_prev = self.q_start.copy()        # the last accepted setpoint; first: the measured joints
         frozen_since: float | None = None   # plan clock frozen (refused / not playing) since
         held_since: float | None = None     # a setpoint held back by MAX_SETPOINT_GAP_RAD since
-        step = dt / arm.scaling_ramp_s
+        step = span / arm.scaling_ramp_s
         last_kick = 0.0
+        slots = _Slots(span, dt)
+        pace = self.schedule = _Schedule(c, dt)
         while True:
-            t_cycle = c.initPeriod()
+            pace.begin()
             now = self.heartbeat = time.monotonic()
             if self.abort.is_set():
                 raise ArmFault(f"streaming aborted {self.where}")
@@ -1021,41 +1123,48 @@ class _Stream:
                 if now - last_kick >= KICK_WHILE_FROZEN_S:   # refused (stderr line) but sends a package
                     c.kickWatchdog()
                     last_kick = now
-                c.waitPeriod(t_cycle)
+                pace.wait()
                 continue
             if frozen_since is not None:
                 tau, q_prev = self._reanchor(tau, q_meas)
                 scaling, frozen_since = 0.0, None
+                slots.restart()
+            if not slots.due(float(r.getTimestamp())):
+                pace.wait()
+                continue
             stopping = arm._stop_requested.is_set()
             held = stopping or arm._pause_requested.is_set()
             target = 0.0 if held else float(np.clip(r.getSpeedScalingCombined(), 0.0, 1.0))
             scaling = min(target, scaling + step) if target > scaling else max(target, scaling - step)
             if stopping and scaling == 0.0:
                 raise ArmFault(f"execution stopped on request {self.where}")
-            tau_next = min(tau + dt * scaling, plan.duration)
+            tau_next = min(tau + span * scaling, plan.duration)
             q_cmd = _interpolate(plan, tau_next)
-            arm._validate_command(q_cmd, q_prev)
+            arm._validate_command(q_cmd, q_prev, span)
+            # a setpoint of more than one period may lead the one the arm pursues by its own step
             gap = float(np.abs(q_cmd - q_meas).max())
-            if gap > MAX_SETPOINT_GAP_RAD:
+            bound = MAX_SETPOINT_GAP_RAD + (float(np.abs(q_cmd - q_prev).max()) if arm.servo_periods > 1 else 0.0)
+            if gap > bound:
                 held_since = now if held_since is None else held_since
                 if now - held_since > arm.catch_up_s:
                     raise StreamDiverged(f"the next setpoint stayed {gap:.3f} rad from the measured joints "
-                                         f"(bound {MAX_SETPOINT_GAP_RAD} rad) for {arm.catch_up_s:g} s "
+                                         f"(bound {bound:.3f} rad) for {arm.catch_up_s:g} s "
                                          f"{self.where}; aborted, re-plan from q()")
                 c.kickWatchdog()
-                c.waitPeriod(t_cycle)
+                pace.wait()
                 continue
             held_since = None
             if not c.servoJ(list(q_cmd), *servo):
                 frozen_since = now                       # refused: freeze at once, never advance
                 log.warning("servoJ refused %s: plan clock frozen", self.where)
-                c.waitPeriod(t_cycle)
+                pace.wait()
                 continue
+            slots.sent()
             tau, q_prev = tau_next, q_cmd
             sent += 1
             if tau >= plan.duration:
                 break
-            c.waitPeriod(t_cycle)
+            pace.wait()
         final_err = self._settle(plan.q[-1])
         if final_err > arm.final_tolerance_rad:
             raise MotionIncomplete(f"the arm ended {final_err:.4f} rad from the goal (tolerance "
@@ -1101,8 +1210,9 @@ class _Stream:
         arm = self.arm
         c, r = self.control, arm._receive
         t_end = time.monotonic() + 1.0
+        pace = self.schedule
         while True:
-            t_cycle = c.initPeriod()
+            pace.begin()
             self.heartbeat = time.monotonic()
             if self.abort.is_set():
                 raise ArmFault("streaming aborted while settling on the goal")
@@ -1113,7 +1223,7 @@ class _Stream:
             if not c.servoJ(list(q_goal), 0.0, 0.0, arm.control_period_s, arm.lookahead_time_s, arm.gain):
                 arm._raise_if_unsafe("while settling on the goal (servoJ refused)")
                 raise ProgramStopped(f"servoJ refused while settling on the goal, {err:.4f} rad away")
-            c.waitPeriod(t_cycle)
+            pace.wait()
 
 
 def _index(plan: Plan, tau: float) -> int:

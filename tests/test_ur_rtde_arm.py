@@ -8,6 +8,7 @@ import subprocess
 import sys
 import threading
 import time
+from datetime import timedelta
 
 import numpy as np
 import pytest
@@ -18,8 +19,8 @@ from motion.checks import PlanChecker
 from motion.trajectory import PoseGoal, TrajectoryPlanner
 from motion.transforms import make_T, pose_vector_from_T, rot_x
 from motion import ur_rtde_arm
-from motion.ur_rtde_arm import (MAX_SETPOINT_GAP_RAD, WATCHDOG_HZ, MotionIncomplete, ProgramStopped,
-                                StreamDiverged, UrRtdeArm, UrRtdeBackend, _Worker, probe_rtde)
+from motion.ur_rtde_arm import (MAX_SETPOINT_GAP_RAD, SERVO_PERIODS, WATCHDOG_HZ, MotionIncomplete,
+                                ProgramStopped, StreamDiverged, UrRtdeArm, UrRtdeBackend, _Worker, probe_rtde)
 from motion.transforms import T_from_pose_vector
 
 MODEL = ArmModel.from_name("ur5e", T_flange_tcp=make_T(p=[0.0, 0.0, 0.05]))
@@ -45,7 +46,11 @@ class FakeUR:
         self.command_cleared = False
         self.robot_mode = 7
         self.tcp = [0.0] * 6       # the active TCP; a new program starts with the installation's (0)
-        self.ticks = 0             # initPeriod calls
+        self.ticks = 0             # initPeriod calls (the controller's clock, in periods)
+        self.stall_at = None       # at this tick the host stalls ...
+        self.stall_ticks = 0       # ... for this many periods of the controller's clock
+        self.servo_times = []      # each accepted servoJ's time argument (s) ...
+        self.servo_ticks = []      # ... and the tick it came in
         self.pause_after = None    # servoJ count after which the pendant pauses the program ...
         self.pause_ticks = 0       # ... for this many periods, then plays it again
         self.resume_at = None
@@ -105,9 +110,11 @@ class FakeControl:
     def initPeriod(self):
         ur = self.ur
         ur.ticks += 1
+        if ur.stall_at is not None and ur.ticks == ur.stall_at:
+            ur.ticks += ur.stall_ticks                   # the host was away: the controller's clock ran on
         if ur.resume_at is not None and ur.ticks >= ur.resume_at:
             ur.program, ur.resume_at = 2, None          # the pendant's play
-        return time.perf_counter()
+        return timedelta(seconds=time.perf_counter())   # ur-rtde: its steady clock, as a timedelta
 
     def waitPeriod(self, t0): pass
 
@@ -119,6 +126,8 @@ class FakeControl:
             ur.refused += 1                              # ur-rtde: False, no exception
             return False
         ur.threads.add(threading.get_ident())
+        ur.servo_times.append(t)
+        ur.servo_ticks.append(ur.ticks)
         ur.gaps.append(float(np.abs(np.array(q) - ur.q).max()))
         ur.servoj.append(np.array(q))
         biased = ur.bias_after is not None and len(ur.servoj) >= ur.bias_after
@@ -182,9 +191,11 @@ class FakeBackend(UrRtdeBackend):
 
 @pytest.fixture
 def fake():
+    """The driver streaming one setpoint a period (servo_periods=1: the tests below count periods
+    and setpoints one to one); the default span is tested on `fake_spans`."""
     ur = FakeUR()
     arm = UrRtdeArm("192.0.2.10", MODEL, checker=PlanChecker(MODEL), backend=FakeBackend(ur),
-                    call_timeout_s=0.5, retry_delay_s=0.01)
+                    call_timeout_s=0.5, retry_delay_s=0.01, servo_periods=1)
     arm.connect()
     yield arm, ur
     arm.close()
@@ -214,6 +225,60 @@ def test_execute_streams_every_setpoint_then_servo_stops(fake):
     assert np.all(np.abs(np.diff(streamed, axis=0)) <= MODEL.spec.qd_max * arm.control_period_s * (1 + 1e-6))
     assert ur.calls.count("servoStop") == 1
     assert report.final_error_rad < 1e-9
+
+
+@pytest.fixture
+def fake_spans():
+    """The driver with its default servoJ span (SERVO_PERIODS control periods a setpoint)."""
+    ur = FakeUR()
+    arm = UrRtdeArm("192.0.2.10", MODEL, checker=PlanChecker(MODEL), backend=FakeBackend(ur),
+                    call_timeout_s=0.5, retry_delay_s=0.01)
+    arm.connect()
+    yield arm, ur
+    arm.close()
+
+
+def _check_span_stream(arm, ur, plan):
+    """The stream's setpoints are the plan's samples one span apart in plan time, in order, each
+    with the span as its servoJ time and within the speed limit over it; the last is the goal."""
+    n = SERVO_PERIODS
+    streamed = np.array(ur.servoj)
+    np.testing.assert_allclose(ur.servo_times, n * arm.control_period_s, rtol=1e-12)
+    k = np.minimum(np.arange(1, len(streamed) + 1) * n, len(plan) - 1)
+    np.testing.assert_allclose(streamed, plan.q[k], atol=1e-9)
+    assert np.all(np.abs(np.diff(streamed, axis=0)) <= MODEL.spec.qd_max * n * arm.control_period_s * (1 + 1e-6))
+    np.testing.assert_allclose(streamed[-1], plan.q[-1], atol=1e-12)
+
+
+def test_setpoints_span_servo_periods_on_the_controller_clock(fake_spans):
+    """A setpoint a span (SERVO_PERIODS periods): the controller interpolates each over its time,
+    so the host may miss its 2 ms by up to half a span without the target standing still."""
+    arm, ur = fake_spans
+    plan = plan_to([0.4, 0.1, 0.3])
+    report = arm.execute(plan)
+    _check_span_stream(arm, ur, plan)
+    # the controller takes setpoint m one period after the first came, plus m spans; each later
+    # one comes half-way between the takes of the one before and its own
+    sent = np.array(ur.servo_ticks)
+    takes = sent[0] + 1 + SERVO_PERIODS * np.arange(len(sent))
+    assert np.all((sent[1:] > takes[:-1]) & (sent[1:] < takes[1:]))
+    assert report.samples == len(ur.servoj) == -(-(len(plan) - 1) // SERVO_PERIODS)
+    assert report.final_error_rad < 1e-9
+
+
+def test_a_late_period_waits_on_the_plan_without_skipping_or_bursting(fake_spans):
+    """The host away for 30 ms mid-plan (the controller's clock ran on 15 periods): the next
+    setpoint is the plan's next sample a span on (the plan waits: nothing skipped, no jump), it is
+    not followed by a burst making up the missed ones, and the stream still ends on the goal."""
+    arm, ur = fake_spans
+    ur.stall_at, ur.stall_ticks = 200, 15
+    plan = plan_to([0.4, 0.1, 0.3])
+    arm.execute(plan)
+    _check_span_stream(arm, ur, plan)
+    gap = np.diff(ur.servo_ticks)
+    assert gap.max() >= 15                               # the stall is in the stream once ...
+    assert np.sum(gap > SERVO_PERIODS + 1) == 1
+    assert gap[1:].min() >= SERVO_PERIODS - 1            # ... and no burst after it
 
 
 def test_protective_stop_mid_plan_latches_until_unlocked(fake):
