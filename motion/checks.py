@@ -176,12 +176,8 @@ class PlanChecker:
 
     def tool_point_positions(self, q: np.ndarray) -> np.ndarray:
         """(N, M, 3) base-frame positions (m) of the M tool points at the N joint vectors q (N, 6)."""
-        q = np.atleast_2d(np.asarray(q, float))
-        out = np.empty((len(q), len(self._tool_points), 3))
-        for k in range(len(q)):
-            T = self.model.fk(q[k])
-            out[k] = self._tool_points @ T[:3, :3].T + T[:3, 3]
-        return out
+        T = self.model.fk_many(np.atleast_2d(np.asarray(q, float)))
+        return np.einsum("nij,mj->nmi", T[:, :3, :3], self._tool_points) + T[:, None, :3, 3]
 
     def tool_speeds(self, plan: Plan, positions: np.ndarray | None = None) -> np.ndarray:
         """(N, M) speed (m/s) of each tool point at each sample, from the sampled positions:

@@ -138,6 +138,18 @@ class ArmModel:
         pin.forwardKinematics(self.model, self.data, q)
         return pin.updateFramePlacement(self.model, self.data, self.flange_frame_id).homogeneous
 
+    def fk_many(self, q: np.ndarray) -> np.ndarray:
+        """T_base_flange (N, 4, 4) at the N joint vectors q (N, 6) rad: `fk` of each, the input
+        checked once (a plan's samples: the check cost as much as the kinematics)."""
+        q = np.asarray(q, dtype=float)
+        if q.ndim != 2 or q.shape[1] != N_JOINTS or not np.all(np.isfinite(q)):
+            raise ValueError(f"joint vectors must be an (N, 6) array of finite values (rad), got shape {q.shape}")
+        out = np.empty((len(q), 4, 4))
+        for k in range(len(q)):
+            pin.forwardKinematics(self.model, self.data, q[k])
+            out[k] = pin.updateFramePlacement(self.model, self.data, self.flange_frame_id).homogeneous
+        return out
+
     def fk_tcp(self, q: np.ndarray) -> np.ndarray:
         """T_base_tcp (4x4) = T_base_flange @ T_flange_tcp."""
         return self.fk(q) @ self._tcp

@@ -34,6 +34,18 @@ def test_fk_matches_textbook_dh_at_1000_random_q(name):
     assert worst <= 1e-9
 
 
+def test_fk_many_is_fk_of_each_row_and_refuses_a_bad_array():
+    model = ArmModel.from_name("ur5e")
+    s = load_arm_spec("ur5e")
+    q = np.random.default_rng(2).uniform(s.q_min, s.q_max, size=(50, 6))
+    np.testing.assert_array_equal(model.fk_many(q), np.array([model.fk(qk) for qk in q]))
+    bad = q.copy()
+    bad[7, 3] = np.nan
+    for wrong in (bad, q[:, :5], q[0]):
+        with pytest.raises(ValueError, match=r"\(N, 6\) array of finite values"):
+            model.fk_many(wrong)
+
+
 def test_fk_at_zero_is_the_ur_reference_pose():
     # At q = 0 a UR5e's flange sits at x = a2 + a3, y = -(d4 + d6), z = d1 - d5 (UR's DH figure).
     T = ArmModel.from_name("ur5e").fk(np.zeros(6))
