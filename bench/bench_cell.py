@@ -8,12 +8,15 @@ every S of bench/seeds.py's TUNE_DEPLOY (tune) or THROUGHPUT_DEPLOY (report) see
 and speed runs the same scenes, so the rows differ only by the cycle and the speed.
 
 A run's time is the sum of its cycles' times: the arm's motion in simulated time (the executed
-plans' durations) plus the wall time of the computing states (capture, which in the simulation
-is a MuJoCo render, classification, selection, back-projection, planning, re-check), so it
-depends on this machine's load; s/part is that time over the parts pointed at, parts/h its
-inverse, and the median is over the parts' own cycle records (a throughput cycle record also
-carries the move home and the capture that preceded it). RTF = the run's time / the wall time it
-took. --through-rtde adds the throughput cycle at each speed driven through the real ur-rtde
+plans' durations), plus the wall time of the computing states (capture, classification,
+selection, back-projection, planning, re-check) less the simulated camera's CPU renders, plus
+the D455's own latency in simulated time for each frame rendered for a capture (two frame
+periods at 30 fps; `sim.sim_camera.SimCamera`): the cell's own computing stays in wall time on
+this machine (so it depends on its load), the simulator's camera cost does not, and the renders'
+wall time is printed beside it (with the s/part it would give), not hidden. s/part is the run's
+time over the parts pointed at, parts/h its inverse, and the median is over the parts' own cycle
+records (a throughput cycle record also carries the move home and the capture that preceded
+it). RTF = the run's time / the wall time it took. --through-rtde adds the throughput cycle at each speed driven through the real ur-rtde
 driver and the loopback controller (its own process, real time). --record-cost runs the first
 scene once more with and once without `caliper-cell sim --record`'s SceneRecorder attached.
 """
@@ -31,10 +34,10 @@ import numpy as np
 
 from cell.artifacts import load_cell_calibration, load_recognizer
 from cell.config import CYCLE_MODES, CellConfig
-from cell.cycle import CellRunner
+from cell.cycle import CellRunner, state_seconds
 from cell.records import RunRecorder, new_run_dir
 from cell.sim_cell import build_sim_scene, sim_devices
-from cell.states import MOVING, State
+from cell.states import State
 from sim.d455 import d455_intrinsics
 from sim.scenes import PAPER_SCENES
 
@@ -42,6 +45,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from seeds import THROUGHPUT_DEPLOY_SEEDS, TUNE_DEPLOY_SEEDS  # noqa: E402
 
 SPEEDS = (0.5, 1.0)
+SPLIT = ("motion_time_s", "compute_time_s", "camera_time_s", "sim_render_s")
 POINTED = ("identified", "wrong", "pointed")
 
 
@@ -60,6 +64,8 @@ class Row:
     limit_violations: int = 0
     faults: int = 0
     run_time_s: float = 0.0
+    split_s: dict = field(default_factory=dict)    # run_time_s's parts (cell.cycle summary) and the renders
+    violations_by_kind: dict = field(default_factory=dict)
     wall_s: float = 0.0
     errors_mm: list = field(default_factory=list)
     part_times_s: list = field(default_factory=list)
@@ -71,6 +77,10 @@ class Row:
             setattr(self, key, getattr(self, key) + (summary[key] or 0))
         self.faults += len(summary["faults"])
         self.run_time_s += summary["run_time_s"]
+        for key in SPLIT:
+            self.split_s[key] = self.split_s.get(key, 0.0) + summary[key]
+        for kind, n in summary["limit_violations_by_kind"].items():
+            self.violations_by_kind[kind] = self.violations_by_kind.get(kind, 0) + n
         self.scenes.append({"seed": seed, "run_time_s": summary["run_time_s"], "pointed": summary["pointed"],
                             "identified": summary["identified"], "wall_s": wall_s})
         self.wall_s += wall_s
@@ -79,8 +89,7 @@ class Row:
         in_process = self.arm == "SimArm"    # else the loopback controller moves the arm, in real time
         for c in cycles:
             for s in c["states"]:
-                t = s["t_sim_s"] if in_process and State(s["state"]) in MOVING else s["t_wall_s"]
-                self.state_s[s["state"]] = self.state_s.get(s["state"], 0.0) + t
+                self.state_s[s["state"]] = self.state_s.get(s["state"], 0.0) + state_seconds(s, in_process)
 
     @property
     def pointed(self) -> int:
@@ -98,8 +107,13 @@ class Row:
             "identified_pct": 100.0 * self.identified / self.parts_total if self.parts_total else None,
             "pointing_error_mm_max": max(self.errors_mm, default=None),
             "pointing_error_mm_median": float(np.median(self.errors_mm)) if self.errors_mm else None,
-            "limit_violations": self.limit_violations, "faults": self.faults,
-            "s_per_part": self.s_per_part, "parts_per_hour": 3600.0 / self.s_per_part if self.pointed else None,
+            "limit_violations": self.limit_violations, "limit_violations_by_kind": self.violations_by_kind,
+            "faults": self.faults,
+            "s_per_part": self.s_per_part,
+            **{f"{key[:-2]}_s_per_part": v / self.pointed if self.pointed else None for key, v in self.split_s.items()},
+            "s_per_part_with_renders": ((self.run_time_s - self.split_s.get("camera_time_s", 0.0)
+                                         + self.split_s.get("sim_render_s", 0.0)) / self.pointed
+                                        if self.pointed else None), "parts_per_hour": 3600.0 / self.s_per_part if self.pointed else None,
             "cycle_s_median": float(np.median(self.part_times_s)) if self.part_times_s else None,
             "run_time_s": self.run_time_s, "wall_s": self.wall_s, "rtf": self.run_time_s / self.wall_s,
             "state_share": {k: v / total for k, v in sorted(self.state_s.items(), key=lambda kv: -kv[1])},
@@ -154,6 +168,20 @@ def table(rows: list[dict]) -> str:
                      f"{r['identified']:>4d}/{r['parts_total']:<3d} {r['identified_pct']:>3.0f}% | {r['wrong']:>5d} | "
                      f"{r['not_sure']:>8d} | {r['missed']:>6d} | {r['pointing_error_mm_max']:>10.2f} | "
                      f"{r['limit_violations']:>10d} | {r['faults']:>6d} | {r['rtf']:>3.1f} |")
+    return "\n".join(lines)
+
+
+def split(rows: list[dict]) -> str:
+    """Per part: the arm's motion (simulated), the cell's computing (wall, renders out), the
+    D455's latency (simulated), s/part (their sum); the simulated camera's renders (wall, not
+    counted) and the s/part counting them instead of the D455's latency."""
+    lines = ["| cycle | arm | speed | motion s/part (sim) | computing s/part (wall) | camera s/part (D455, sim) | "
+             "s/part | sim renders s/part (wall, not counted) | s/part with the renders instead |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['mode']} | {r['arm']} | {r['speed']:.2f} | {r['motion_time_s_per_part']:.2f} | "
+                     f"{r['compute_time_s_per_part']:.2f} | {r['camera_time_s_per_part']:.2f} | {r['s_per_part']:.2f} | "
+                     f"{r['sim_render_s_per_part']:.2f} | {r['s_per_part_with_renders']:.2f} |")
     return "\n".join(lines)
 
 
@@ -219,7 +247,15 @@ def main() -> None:
     print()
     print(table(rows))
     print()
-    print("each state's share of the run's time (motion simulated, computing wall):")
+    print("per part, the run's time split (motion simulated, computing wall less the simulated camera's renders, "
+          "camera the D455's latency simulated):")
+    print(split(rows))
+    print()
+    print("limit violations of the executed motion, by kind:")
+    for r in rows:
+        print(f"  {r['mode']} {r['arm']} speed {r['speed']:.2f}: {r['limit_violations_by_kind']}")
+    print()
+    print("each state's share of the run's time (motion simulated, computing wall less renders plus the D455's latency):")
     print(shares(rows))
     for r in rows:
         if r["arm"] == "SimArm":

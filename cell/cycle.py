@@ -264,6 +264,7 @@ class CellRunner:
 
     def _step(self, state: State) -> str:
         t0, sim0, camera_events0 = time.perf_counter(), self._sim_time(), len(self._camera_events())
+        render0, latency0 = self._camera_costs()
         controls = self.controls
         waited0 = controls.waited_s() if controls is not None else 0.0
         try:
@@ -289,8 +290,10 @@ class CellRunner:
                 self._camera_suspect |= isinstance(err, (CameraTimeout, CameraError))
                 event = "fault"
         cycle = self._cycle
+        render1, latency1 = self._camera_costs()
         cycle.states.append({"state": state.value, "event": event, "t_wall_s": time.perf_counter() - t0,
-                             "t_sim_s": self._sim_time() - sim0, "at": time.time()})
+                             "t_sim_s": self._sim_time() - sim0, "t_render_s": render1 - render0,
+                             "t_camera_s": latency1 - latency0, "at": time.time()})
         if state in (State.CLASSIFY, State.SELECT, State.BACKPROJECT, State.CLASSIFY_AGAIN) and event != "fault":
             self._notify_decision(state)
         if cycle.ended:
@@ -325,6 +328,12 @@ class CellRunner:
             mark = cycle_target_mark(c, self.dev.T_flange_cam, self.dev.recognizer)
         self._notify("decision", cycle=c.index, state=state.value, frame=frame, judgements=list(judgements),
                      highlight=highlight, role=role, mark=mark)
+
+    def _camera_costs(self) -> tuple[float, float]:
+        """A simulated camera's (render wall time, the D455's latency) so far (s; SimCamera's
+        `render_wall_s`, `latency_s`); (0, 0) for a real camera, whose wall time is its own."""
+        camera = self.dev.camera
+        return float(getattr(camera, "render_wall_s", 0.0)), float(getattr(camera, "latency_s", 0.0))
 
     def _sim_time(self) -> float:
         world = getattr(self.dev.arm, "world", None)
@@ -859,7 +868,10 @@ class CellRunner:
                                        role=LOOKED_AT)
         executions = list(c.executions.values()) + [e for k in c.looks for e in k.executions.values()]
         motion_s = sum(e.duration_s for e in executions)
-        compute_s = sum(s["t_wall_s"] for s in c.states if State(s["state"]) in COMPUTING)
+        computing = [s for s in c.states if State(s["state"]) in COMPUTING]
+        render_s = sum(s.get("t_render_s", 0.0) for s in computing)
+        compute_s = sum(s["t_wall_s"] for s in computing) - render_s
+        camera_s = sum(s.get("t_camera_s", 0.0) for s in computing)
         record = {
             "cycle": c.index, "outcome": c.outcome, "states": c.states,
             "recognitions": [dict(j.recognition.to_dict(), sure=j.sure, why_not=j.why_not, posterior=j.posterior)
@@ -877,7 +889,8 @@ class CellRunner:
             "perception_timing_s": c.timing,
             "frames_dropped": c.frames_dropped, "frame_rest_check": c.rest_check,
             "camera_events": self._new_camera_events(),
-            "cycle_time_s": motion_s + compute_s, "motion_time_s": motion_s, "compute_time_s": compute_s,
+            "cycle_time_s": motion_s + compute_s + camera_s, "motion_time_s": motion_s,
+            "compute_time_s": compute_s, "camera_time_s": camera_s, "sim_render_s": render_s,
         }
         self.rec.write_cycle(record)
         self._notify("cycle", record=record)
@@ -923,6 +936,10 @@ class CellRunner:
             "cycle_time_s_median": float(np.median(times)) if times else None,
             # every cycle's time (the empty last capture's, the final EXIT's included) over the parts pointed at
             "run_time_s": run_time, "parts_per_hour": 3600.0 * len(pointed) / run_time if run_time > 0 else None,
+            # run_time_s split: motion (simulated), the cell's computing (wall, a simulated camera's
+            # renders taken out), the D455's latency (simulated); the renders' wall, not counted
+            **{key: float(sum(c.get(key, 0.0) for c in cycles))
+               for key in ("motion_time_s", "compute_time_s", "camera_time_s", "sim_render_s")},
             "faults": self.faults,
             "camera_events": self._camera_events(),
             "camera_reconnects": sum(e["event"] == "reconnected" for e in self._camera_events()),
@@ -959,12 +976,20 @@ class CellRunner:
         return summary_table(self.rec.cycles)
 
 
+def state_seconds(s: dict, moving_in_sim: bool = True) -> float:
+    """One state record's time as the cell spends it (s): a moving state's simulated motion time
+    (`moving_in_sim`; else its wall time, the arm moving in a controller's real time), a
+    computing state's wall time less a simulated camera's render time plus the D455's latency
+    (`t_render_s`, `t_camera_s`)."""
+    if State(s["state"]) in MOVING:
+        return s["t_sim_s"] if moving_in_sim else s["t_wall_s"]
+    return s["t_wall_s"] - s.get("t_render_s", 0.0) + s.get("t_camera_s", 0.0)
+
+
 def state_times(cycles: list[dict]) -> dict[str, list[float]]:
-    """Per state: its time in each cycle (s): simulated motion time for moving states, wall time
-    for the computing ones."""
+    """Per state: its time in each cycle (s), as `state_seconds` counts it."""
     out: dict[str, list[float]] = {}
     for c in cycles:
         for s in c["states"]:
-            moving = State(s["state"]) in MOVING
-            out.setdefault(s["state"], []).append(s["t_sim_s"] if moving else s["t_wall_s"])
+            out.setdefault(s["state"], []).append(state_seconds(s))
     return out

@@ -71,6 +71,16 @@ class ControllerSyncedCamera:
     def events(self) -> list[dict]:
         return self.camera.events
 
+    @property
+    def render_wall_s(self) -> float:
+        """The simulated camera's render wall time so far (s; SimCamera)."""
+        return self.camera.render_wall_s
+
+    @property
+    def latency_s(self) -> float:
+        """The D455's latency for the frames delivered so far (s; SimCamera)."""
+        return self.camera.latency_s
+
     def clock(self) -> tuple[float, TimestampDomain]:
         """Now on the host's system clock (s since the epoch), which frames are stamped with."""
         return time.time(), TimestampDomain.SYSTEM_TIME

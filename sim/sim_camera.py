@@ -11,6 +11,12 @@ It copies the hardware path's unpleasant parts:
   exposes a frame every 1/fps s and keeps the newest unread one, as librealsense's pipeline
   queue (one frame set) does (its world state is kept and rendered only if a capture reads it); `capture` returns that one first, however old. Unwired, every
   capture renders the world as it is now.
+- Cost accounting: `render_wall_s` sums the wall time (s) its renders took (CPU rendering, a
+  simulator cost the D455 does not have: it streams frames whatever the host does) and
+  `latency_s` the D455's own latency (s) for the frames it delivered: a frame rendered for a
+  capture (the world as it is now) counts `frame_latency_s`, by default two frame periods (the
+  wait for the next exposure to start, then its exposure and transfer, each up to 1/fps); a
+  frame the pipeline had already queued counts nothing (the host reads it at once).
 - USB loss (`unplug`, `schedule_unplug`, `replug`, on the simulation clock): a capture while
   unplugged waits its timeout, then recovers as perception.realsense.RealSenseCamera does
   (perception.reconnect: the same window, polls and settle time), the world running on while
@@ -18,6 +24,8 @@ It copies the hardware path's unpleasant parts:
   is refused with CameraChanged), otherwise CameraDisconnected.
 """
 from __future__ import annotations
+
+import time
 
 import mujoco
 import numpy as np
@@ -54,6 +62,9 @@ class SimCamera:
         self.reconnect = reconnect
         self.warmup_frames = int(warmup_frames)
         self.frames_delivered = 0
+        self.frame_latency_s = 2.0 / self.fps
+        self.render_wall_s = 0.0                 # wall time of every render so far (s)
+        self.latency_s = 0.0                     # the D455's latency for the frames delivered (s)
         self.events: list[dict] = []
         self.serial = SIM_SERIAL
         self.name = SIM_NAME
@@ -157,7 +168,13 @@ class SimCamera:
         if self.stall_after is not None and self.frames_delivered >= self.stall_after:
             raise CameraTimeout(f"no frame from the simulated camera within {timeout_s:.1f} s "
                                 f"(stall injected after {self.stall_after} frames)")
-        frame = self._render_then(*self._pending) if self._pending is not None else self._render()
+        wall0 = time.perf_counter()
+        if self._pending is not None:
+            frame = self._render_then(*self._pending)
+        else:
+            frame = self._render()
+            self.latency_s += self.frame_latency_s
+        self.render_wall_s += time.perf_counter() - wall0
         self._pending = None
         self.frames_delivered += 1
         return frame

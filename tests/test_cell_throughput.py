@@ -12,7 +12,7 @@ from cell.cycle import CellRunner
 from cell.records import RunRecorder, new_run_dir
 from cell.sim_cell import GroundTruth, build_sim_scene, sim_devices
 from cell.sim_enroll import enroll_from_simulation
-from cell.states import MOVING, TRANSITIONS, State
+from cell.states import COMPUTING, MOVING, TRANSITIONS, State
 from sim.d455 import TRUE_T_FLANGE_CAM
 
 ENROLLED = ("nut_f", "nut_g", "screw_e", "screw_f", "screw_g", "screw_h")
@@ -122,6 +122,20 @@ def test_one_capture_serves_every_part_each_rechecked_before_its_pointing(tmp_pa
     assert all(len(c["rechecks"]) == 1 and c["rechecks"][0]["unchanged"] for c in cycles[:3])
     assert not scene.present()
     assert np.abs(scene.world.arm_q() - CONFIG.home_q).max() < 1e-2   # home at the end
+    # a cycle's time: the motion (simulated), the computing's wall less the simulated camera's
+    # renders, and the D455's latency (two frame periods) for each frame rendered for a capture
+    camera = devices.camera
+    for c in cycles:
+        computing = [s for s in c["states"] if State(s["state"]) in COMPUTING]
+        assert c["compute_time_s"] == pytest.approx(sum(s["t_wall_s"] - s["t_render_s"] for s in computing))
+        assert c["cycle_time_s"] == pytest.approx(c["motion_time_s"] + c["compute_time_s"] + c["camera_time_s"])
+        for s in computing:
+            assert 0.0 <= s["t_render_s"] <= s["t_wall_s"]
+            assert s["t_camera_s"] / camera.frame_latency_s == pytest.approx(round(s["t_camera_s"] / camera.frame_latency_s))
+            assert (s["t_camera_s"] > 0) == (s["state"] in ("CAPTURE", "RECHECK")), s
+    assert camera.frame_latency_s == pytest.approx(2 / 30)
+    assert summary["camera_time_s"] == pytest.approx(camera.latency_s)
+    assert summary["sim_render_s"] == pytest.approx(camera.render_wall_s, rel=1e-6) and camera.render_wall_s > 0
     # every plan was checked before it was executed, and a pointing's three moves (to above the
     # part, the approach, the retreat) were all checked before the first of them started
     executed = [p for kind, p in log.events if kind == "execute"]
