@@ -5,12 +5,14 @@ Rendering 1280 x 720 with MuJoCo's software GL as the camera does (4x multisampl
 shadow maps) costs about 0.36 s of CPU a frame on the development machine. So the live view is a
 preview render (no multisampling, shadows or reflections: about 0.05 s a frame; the cell's
 decisions are made, and drawn, on the camera's own full render) made in a child process at a
-lower scheduling priority (`RENDER_NICE`, on top of the console's own), with its own copy of the
+the lowest scheduling priority (`RENDER_NICE`), with its own copy of the
 world, built from the WorldSpec of the scene the cell shows (cell.console.link.CellLink.show).
 While a page is open, the relay asks the cell for the joint positions (`qpos`: a copy the cell's
 link thread reads off the arrays the runner steps) `fps` times a second and sends them with the
 caption (the cell's state) to the child, which runs the kinematics, renders the wrist D455 (or
-the camera the cell named), draws the caption and sends back the JPEG; the relay publishes it
+the camera the cell named; joints that have not moved since the last frame, as between the
+captures of a run through the loopback controller, are not rendered again), draws the caption
+and sends back the JPEG; the relay publishes it
 on the hub's "live" channel. A new scene rebuilds the child's world. While no page is open, or
 no scene is shown (hardware), nothing is asked or rendered. A torn copy (read while a physics
 step writes) can only misplace one frame by one step; a frame the child has not finished is
@@ -30,7 +32,7 @@ import numpy as np
 from cell.console.client import CellClient, CellGone
 
 LIVE_FPS = 4.0
-RENDER_NICE = 5            # the render process yields the cores to the cell's and the server's (nice increment)
+RENDER_NICE = 19           # nice increment (clamped at 19, the lowest priority): the cores go to the cell's and the server's first
 CHILD_START_TIMEOUT_S = 30.0
 
 
@@ -119,8 +121,10 @@ class LiveView:
 
 def _render_process(conn, nice: int) -> None:
     """The child, at `nice` (a Linux nice increment): per ("scene", spec, camera) its own SimWorld
-    (answered with the camera's (width, height)), per ("frame", caption, qpos) the camera rendered
-    at those joints (answered with the JPEG); None ends it, as does the relay's end closing."""
+    (answered with the camera's (width, height)), per ("frame", caption, qpos) the camera at those
+    joints with the caption drawn (answered with the JPEG; joints equal to the last frame's are
+    not rendered again, only captioned); None ends it, as does the relay's end closing."""
+    os.environ["LP_NUM_THREADS"] = "1"         # Mesa's software GL on one core at a time, not every core in bursts
     import cv2
     import mujoco
 
@@ -130,7 +134,7 @@ def _render_process(conn, nice: int) -> None:
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C is the cell's: this ends with the console
     os.nice(nice)
-    world = renderer = None
+    renderer = rendered = None                    # rendered: (qpos, BGR image) of the last render
     try:
         while True:
             message = conn.recv()
@@ -142,22 +146,24 @@ def _render_process(conn, nice: int) -> None:
                 world, camera = SimWorld(message[1]), message[2] or WRIST_CAMERA
                 world.model.vis.quality.offsamples = 0        # a preview: no multisampling (before the GL context)
                 intr = world.camera_intrinsics(camera)
-                renderer = mujoco.Renderer(world.model, intr.height, intr.width)
+                renderer, rendered = mujoco.Renderer(world.model, intr.height, intr.width), None
                 st = text_style(intr.height)
                 conn.send((intr.width, intr.height))
                 continue
             _, caption, qpos = message
-            world.data.qpos[:] = qpos
-            mujoco.mj_kinematics(world.model, world.data)
-            mujoco.mj_camlight(world.model, world.data)
-            renderer.update_scene(world.data, camera=camera)
-            renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
-            renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
-            bgr = cv2.cvtColor(renderer.render(), cv2.COLOR_RGB2BGR)
+            if rendered is None or not np.array_equal(rendered[0], qpos):
+                world.data.qpos[:] = qpos
+                mujoco.mj_kinematics(world.model, world.data)
+                mujoco.mj_camlight(world.model, world.data)
+                renderer.update_scene(world.data, camera=camera)
+                renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+                renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+                rendered = (qpos, cv2.cvtColor(renderer.render(), cv2.COLOR_RGB2BGR))
+            bgr = rendered[1].copy()
             if caption:
                 w = cv2.getTextSize(caption, FONT, st.scale, st.thickness)[0][0] + 2 * st.pad
                 draw_text_block(bgr, (0, 0, w, st.line_px + st.pad), [caption], [(255, 255, 255)], st)
-            conn.send_bytes(encode_jpeg(np.ascontiguousarray(bgr)))
+            conn.send_bytes(encode_jpeg(bgr))
     except (EOFError, OSError):
         return                                  # the console went away
     finally:

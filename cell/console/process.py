@@ -31,7 +31,7 @@ from cell.console.client import CellClient
 from cell.console.hub import ConsoleHub
 from cell.console.live import LiveView
 
-CONSOLE_NICE = 5           # the console's process yields the cores to the cell's (Linux nice increment)
+CONSOLE_NICE = 10          # Linux nice increment: the cell's threads (nice 0) preempt this process at once
 SERVER_STOP_S = 5.0
 
 
