@@ -6,26 +6,33 @@ CellRunner; UrRtdeArm streams servoJ at 500 Hz through the real ur-rtde client t
 controller), in three conditions, alternating:
 
 - `no console`: the plain run;
-- `console + browser`: the console attached (state pushes, the decision images drawn and encoded
-  on its worker, the live wrist camera rendered at 1280 x 720 on its thread) and one headless
-  chromium showing the page, which presses Start;
+- `console + browser`: the console attached (its process: the server's state pushes, the
+  decision images drawn and encoded, the live wrist camera rendered at 1280 x 720 in its render
+  process; in the cell's: the link) and one headless chromium showing the page, which presses Start;
 - `console + browser + stalled client`: the same, plus a WebSocket client that connects and then
-  never reads (a vanished browser: its socket fills and the server's send to it waits).
+  never reads (a vanished browser: its socket fills and the server's send to it waits; a bare
+  socket, no thread in the cell's process).
 
 Every servoJ call's start is timed on the streaming thread (perf_counter); the period error is
 |t[i+1] - t[i] - 2 ms| within each plan (the gaps between plans are not periods). Printed per
-condition, median over runs: p50 / p99 / max period error and its standard deviation (ms), and
-for the console: the images per second the browser received on each channel and the delay from
-each transition of the cell to the page (JavaScript, same machine's clock), and how long the
-console's observer calls took on the runner's thread (all the console ever does there).
+condition over its periods pooled across runs: p50 / p99 / max period error and its standard
+deviation (ms); the p99 and std against no console with a 95 % interval from a bootstrap over
+rounds (READING says why and how to read it); for the console, median over runs: the images per
+second the browser received and the server published, the delay from each transition of the
+cell to the page (JavaScript, same machine's clock), and how long the console's observer calls
+took on the runner's thread (all the console ever does there: the controls' bookkeeping and one
+non-blocking pipe write).
 
-    python bench/bench_console.py [--runs 3] [--out bench/reports/console.md]
+    python bench/bench_console.py [--runs 10] [--warmup 1] [--out bench/reports/console.md]
     python bench/bench_console.py --screenshot bench/figures/console.png     # the README's picture
 """
 from __future__ import annotations
 
 import argparse
+import base64
 import os
+import resource
+import socket
 import sys
 import tempfile
 import time
@@ -38,6 +45,24 @@ from bench_rtde import _Timed  # noqa: E402  (the servoJ timer of the driver's o
 
 CONDITIONS = ("no console", "console + browser", "console + browser + stalled client")
 PARTS = ["nut_g"]
+TARGET = 1.10                 # issue 17: the jitter with a console within 10 % of the run without
+BOOTSTRAP_DRAWS = 2000
+READING = """How to read it: the jitter is the servoJ period error of the streaming thread. A run's own p99
+moves by a factor of two from one run to the next on the same machine (the `p99 of single runs`
+row), so one run per condition, or a median of three, cannot tell 10 % apart. The figures above
+pool each condition's periods over all its runs, and the interval resamples whole rounds (the
+runs of one round ran back to back, under the same load; periods within a run are not
+independent, its stalls come in bursts) 2000 times. The 10 % target is met where the interval's
+upper end is at most +10 %, missed where its lower end is above +10 %, and not decided where the
+interval spans +10 %: then only more rounds narrow it (its width shrinks about as one over the
+square root of the rounds). Live images and transition delays: the target is >= 2 images/s at
+the page (1280 x 720) and a transition on the page within 200 ms."""
+
+
+def _setpoint_period_s(arm) -> float:
+    """The driver's period between setpoints (s): one control period, or `servo_periods` of them
+    where the driver has each servoJ span several (motion.ur_rtde_arm.SERVO_PERIODS)."""
+    return arm.control_period_s * getattr(arm, "servo_periods", 1)
 
 
 def _period_errors_ms(calls: list[tuple[float, float]], dt: float) -> np.ndarray:
@@ -47,21 +72,26 @@ def _period_errors_ms(calls: list[tuple[float, float]], dt: float) -> np.ndarray
     return np.abs(periods[periods < 10 * dt] - dt) * 1e3
 
 
-def _timed(observe, durations: list[float]):
-    """`observe` (a runner observer) timing each call on the runner's thread into `durations` (s)."""
+def _timed(observe, durations: list[tuple[float, float]]):
+    """`observe` (a runner observer) timing each call on the runner's thread into `durations`:
+    (wall, this thread's CPU) s; wall far over CPU is time spent waiting (for the interpreter lock
+    or a core)."""
     def timed(kind: str, payload: dict) -> None:
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.thread_time()
         observe(kind, payload)
-        durations.append(time.perf_counter() - t)
+        durations.append((time.perf_counter() - t, time.thread_time() - c))
     return timed
 
 
-def one_run(condition: str, tmp: Path) -> dict:
-    """One cycle through the loopback controller in `condition`; its statistics."""
+def one_run(condition: str, tmp: Path, browser_as_root: bool = False) -> tuple[np.ndarray, dict]:
+    """One cycle through the loopback controller in `condition`: its servoJ period errors (ms) and
+    the console's figures (empty without one). The browser runs as a user's would (without the
+    capability to raise its priority) unless `browser_as_root`."""
+    import httpx
+
     from cell.artifacts import load_recognizer
     from cell.config import CellConfig
     from cell.console.browser import headless_chromium
-    from cell.console.live import SimLiveView
     from cell.console.server import Console
     from cell.cycle import CellRunner
     from cell.records import RunRecorder, new_run_dir
@@ -81,21 +111,20 @@ def one_run(condition: str, tmp: Path) -> dict:
             arm._control = timers[-1]
 
     runner.observers.append(time_servoj)
+    children0 = _children_cpu_s()
     console = browser = stalled = None
     out: dict = {}
-    hook_s: list[float] = []
+    hook_s: list[tuple[float, float]] = []
     try:
         if condition != "no console":
-            from websockets.sync.client import connect
-
-            console = Console(recognizer=runner.dev.recognizer, truth=devices.truth, port=0).start()
+            console = Console(port=0).start()
             console.attach(runner)
             runner.observers[-2:] = [_timed(o, hook_s) for o in runner.observers[-2:]]   # the console's two
-            console.show_live(SimLiveView(scene.world, console.hub, caption=console.hub.caption))
-            browser = headless_chromium(tmp / f"profile-{time.monotonic_ns()}")
+            console.show_live(scene.world)
+            browser = headless_chromium(tmp / f"profile-{time.monotonic_ns()}", raise_priority=browser_as_root)
             browser.get(console.url)
             if "stalled" in condition:
-                stalled = connect(f"ws://127.0.0.1:{console.port}/ws", max_queue=1).__enter__()
+                stalled = _stalled_client(console.port)
             t0 = time.monotonic()
             browser.execute_script("setTimeout(() => document.getElementById('btn-start').click(), 500)")
         else:
@@ -104,66 +133,149 @@ def one_run(condition: str, tmp: Path) -> dict:
         wall = time.monotonic() - t0
         if summary["final_state"] != "DONE":
             raise RuntimeError(f"{condition}: the run ended {summary['final_state']}: {summary['faults']}")
-        err = _period_errors_ms(timers[0].calls, arm.control_period_s)
-        out = {"p50": float(np.percentile(err, 50)), "p99": float(np.percentile(err, 99)), "max": float(err.max()),
-               "std": float(np.std(err)), "n": float(err.size)}
+        err = _period_errors_ms(timers[0].calls, _setpoint_period_s(arm))
         if browser is not None:
             stats = browser.execute_script("return window.consoleStats")
+            published = httpx.get(f"{console.url}api/state", timeout=10.0).json()["images"].get("live", {})
             out.update(live_fps=stats["images"]["live"] / wall, decision_images=float(stats["images"]["decision"]),
                        latency_p50_ms=1e3 * float(np.median(stats["latencies"])),
                        latency_max_ms=1e3 * float(np.max(stats["latencies"])),
-                       live_published_fps=console.live.frames / wall,
-                       hook_p99_us=1e6 * float(np.percentile(hook_s, 99)), hook_max_us=1e6 * float(np.max(hook_s)))
+                       live_published_fps=published.get("seq", 0) / wall,
+                       hook_p99_us=1e6 * float(np.percentile([w for w, _ in hook_s], 99)),
+                       hook_max_us=1e6 * float(max(w for w, _ in hook_s)),
+                       hook_cpu_p99_us=1e6 * float(np.percentile([c for _, c in hook_s], 99)))
     finally:
         if stalled is not None:
-            stalled.__exit__(None, None, None)
+            stalled.close()
         if browser is not None:
             browser.quit()
+        children1 = _children_cpu_s()
         if console is not None:
             console.close()
         scene.world.close()
-    return out
+    if console is not None:                # the browser, then the console's process with its render process, ended
+        out["browser_cpu"] = (children1 - children0) / wall
+        out["console_cpu"] = (_children_cpu_s() - children1) / wall
+    return err, out
 
 
-def jitter(runs: int, lines: list[str]) -> dict[str, dict[str, float]]:
-    """Median per condition over `runs` alternating runs; each run's line is appended to `lines`."""
+def _stalled_client(port: int) -> socket.socket:
+    """A WebSocket client that opens /ws and then never reads (a vanished browser): a bare socket
+    with no thread in this process, so the kernel's buffers fill and the server's sends to it wait."""
+    sock = socket.create_connection(("127.0.0.1", port), timeout=5.0)
+    key = base64.b64encode(os.urandom(16)).decode()
+    sock.sendall((f"GET /ws HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+                  f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n").encode())
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    return sock
+
+
+def _children_cpu_s() -> float:
+    """CPU seconds (user + system) of this process's ended and waited-for children and theirs."""
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def _stats(err: np.ndarray) -> dict[str, float]:
+    """p50 / p99 / max / std of period errors (ms) and how many."""
+    return {"p50": float(np.percentile(err, 50)), "p99": float(np.percentile(err, 99)), "max": float(err.max()),
+            "std": float(np.std(err)), "n": float(err.size)}
+
+
+def jitter(runs: int, warmup: int, lines: list[str], browser_as_root: bool = False) -> dict:
+    """`warmup` rounds not counted, then `runs` rounds of the conditions, alternating; each run's
+    line is appended to `lines`. Returns per condition the period errors of each counted run
+    ("errors", ms) and its console figures ("figures")."""
     from cell.config import CellConfig
     from cell.rtde_cell import launch_cell_controller
 
-    rows: dict[str, dict[str, list[float]]] = {c: {} for c in CONDITIONS}
+    rows: dict = {c: {"errors": [], "figures": []} for c in CONDITIONS}
     with tempfile.TemporaryDirectory() as tmp, launch_cell_controller(CellConfig()):
-        for k in range(runs):
+        for k in range(warmup + runs):
             for condition in CONDITIONS:
-                stats = one_run(condition, Path(tmp))
-                lines.append(f"run {k + 1}/{runs} {condition}: " + ", ".join(f"{key} {v:.3f}" for key, v in stats.items()))
+                err, figures = one_run(condition, Path(tmp), browser_as_root)
+                label = f"warm-up {k + 1}/{warmup}" if k < warmup else f"run {k - warmup + 1}/{runs}"
+                stats = dict(_stats(err), **figures)
+                lines.append(f"{label} {condition}: " + ", ".join(f"{key} {v:.3f}" for key, v in stats.items()))
                 print(lines[-1], flush=True)
-                for key, v in stats.items():
-                    rows[condition].setdefault(key, []).append(v)
-    return {c: {key: float(np.median(v)) for key, v in r.items()} for c, r in rows.items()}
+                if k >= warmup:
+                    rows[condition]["errors"].append(err)
+                    rows[condition]["figures"].append(figures)
+    return rows
 
 
-def report(med: dict[str, dict[str, float]], runs: int) -> str:
-    base = med["no console"]
-    lines = [f"servoJ period error over one cycle of `sim --through-rtde --parts {','.join(PARTS)}` at 500 Hz "
-             f"(median of {runs} runs per condition, alternating; load average {os.getloadavg()[0]:.1f} on "
-             f"{os.cpu_count()} CPUs)", "",
+def paired_bootstrap(errors: dict[str, list[np.ndarray]], metric: str, draws: int = BOOTSTRAP_DRAWS,
+                     seed: int = 17) -> dict[str, tuple[float, float, float]]:
+    """Per condition: the ratio of `metric` ("p99" or "std") of its pooled period errors to the
+    pooled no-console one, and its 95 % interval, resampling whole rounds with replacement (a
+    round's runs share the machine's state then, and periods within a run are not independent:
+    its stalls come in bursts). Returns condition -> (ratio, low, high)."""
+    rng = np.random.default_rng(seed)
+    n = len(errors["no console"])
+    stat = (lambda e: float(np.percentile(e, 99))) if metric == "p99" else (lambda e: float(np.std(e)))
+    picks = [rng.integers(0, n, n) for _ in range(draws)]
+    base = [stat(np.concatenate([errors["no console"][i] for i in p])) for p in picks]
+    out = {}
+    for c in CONDITIONS:
+        ratio = stat(np.concatenate(errors[c])) / stat(np.concatenate(errors["no console"]))
+        boot = np.array([stat(np.concatenate([errors[c][i] for i in p])) / b for p, b in zip(picks, base)])
+        lo, hi = np.percentile(boot, [2.5, 97.5])
+        out[c] = (ratio, float(lo), float(hi))
+    return out
+
+
+def verdict(lo: float, hi: float, target: float = TARGET) -> str:
+    """What a 95 % interval (lo, hi) of a ratio says about `target` (1.1: within 10 %)."""
+    if hi <= target:
+        return f"within {100 * (target - 1):.0f} %"
+    if lo > target:
+        return f"over {100 * (target - 1):.0f} %"
+    return "not decided by these runs"
+
+
+def report(rows: dict, runs: int, warmup: int, load: tuple[float, float], browser_as_root: bool = False) -> str:
+    pooled = {c: _stats(np.concatenate(rows[c]["errors"])) for c in CONDITIONS}
+    lines = [f"servoJ period error over one cycle of `sim --through-rtde --parts {','.join(PARTS)}` at 500 Hz: "
+             f"{runs} rounds of the three conditions, alternating, after {warmup} warm-up round(s) not counted; "
+             f"periods pooled over a condition's runs; load average {load[0]:.1f} at the start, {load[1]:.1f} at "
+             f"the end, on {os.cpu_count()} CPUs; the browser "
+             + ("as root's (its compositor and IO threads at nice -8)" if browser_as_root
+                else "as a user's (it cannot raise its threads' priority)"), "",
              "| metric | " + " | ".join(CONDITIONS) + " |", "|---|" + "---:|" * len(CONDITIONS)]
     for key, label in (("p50", "period error p50 (ms)"), ("p99", "period error p99 (ms)"),
-                       ("max", "period error max (ms)"), ("std", "period error std (ms)"),
-                       ("n", "periods")):
-        lines.append(f"| {label} | " + " | ".join(f"{med[c][key]:.3f}" for c in CONDITIONS) + " |")
-    for key, label in (("p99", "p99 vs no console"), ("std", "std vs no console")):
-        lines.append(f"| {label} | " + " | ".join(f"{100 * (med[c][key] / base[key] - 1):+.1f} %" for c in CONDITIONS)
+                       ("max", "period error max (ms)"), ("std", "period error std (ms)"), ("n", "periods")):
+        lines.append(f"| {label} | " + " | ".join(f"{pooled[c][key]:.3f}" if key != "n" else f"{pooled[c][key]:.0f}"
+                                                    for c in CONDITIONS) + " |")
+    for metric in ("p99", "std"):
+        ci = paired_bootstrap({c: rows[c]["errors"] for c in CONDITIONS}, metric)
+        lines.append(f"| {metric} vs no console (95 % interval) | " + " | ".join(
+            f"{100 * (r - 1):+.1f} % ({100 * (lo - 1):+.1f} .. {100 * (hi - 1):+.1f} %)" for r, lo, hi in
+            (ci[c] for c in CONDITIONS)) + " |")
+        lines.append(f"| {metric}: the 10 % target | - | " + " | ".join(verdict(*ci[c][1:]) for c in CONDITIONS[1:])
                      + " |")
+    per_run = {c: [_stats(e)["p99"] for e in rows[c]["errors"]] for c in CONDITIONS}
+    lines.append("| p99 of single runs, min .. max (ms) | " + " | ".join(
+        f"{min(per_run[c]):.2f} .. {max(per_run[c]):.2f}" for c in CONDITIONS) + " |")
     for key, label in (("live_fps", "live images received by the browser (/s)"),
                        ("live_published_fps", "live images published (/s)"),
                        ("decision_images", "decision images received"),
                        ("latency_p50_ms", "transition -> page p50 (ms)"),
                        ("latency_max_ms", "transition -> page max (ms)"),
                        ("hook_p99_us", "console's observers on the runner's thread p99 (us)"),
-                       ("hook_max_us", "console's observers on the runner's thread max (us)")):
-        lines.append(f"| {label} | " + " | ".join(f"{med[c][key]:.1f}" if key in med[c] else "-" for c in CONDITIONS)
-                     + " |")
+                       ("hook_max_us", "console's observers on the runner's thread max (us)"),
+                       ("hook_cpu_p99_us", "... their CPU time on that thread p99 (us)"),
+                       ("console_cpu", "CPU of the console's process and its render process (cores, start included)"),
+                       ("browser_cpu", "CPU of the browser (chromedriver and what it waited for; cores)")):
+        cells = []
+        for c in CONDITIONS:
+            values = [f[key] for f in rows[c]["figures"] if key in f]
+            if not values:
+                cells.append("-")
+                continue
+            worst = min(values) if "fps" in key or "images" in key else max(values)
+            digits = 2 if key.endswith("_cpu") else 1
+            cells.append(f"{np.median(values):.{digits}f} (worst {worst:.{digits}f})")
+        lines.append(f"| {label}, median over runs | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -198,20 +310,30 @@ def screenshot(path: Path) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--runs", type=int, default=3)
-    ap.add_argument("--out", type=Path, default=None, help="also write the table here (markdown)")
+    ap.add_argument("--runs", type=int, default=10, help="rounds counted (each runs the three conditions)")
+    ap.add_argument("--warmup", type=int, default=1, help="rounds run first and not counted")
+    ap.add_argument("--browser-as-root", action="store_true",
+                    help="let chromium raise its threads to nice -8 as it does when run by root (by default it "
+                         "runs as a user's browser does, without that capability)")
+    ap.add_argument("--out", type=Path, default=None, help="also write the report here (markdown)")
     ap.add_argument("--screenshot", type=Path, default=None, help="only save the page's screenshot here")
     args = ap.parse_args()
     if args.screenshot is not None:
         screenshot(args.screenshot)
         return
+    if args.runs < 2:
+        ap.error("--runs must be at least 2 (the interval resamples rounds)")
     lines: list[str] = []
-    table = report(jitter(args.runs, lines), args.runs)
+    load0 = os.getloadavg()[0]
+    rows = jitter(args.runs, args.warmup, lines, args.browser_as_root)
+    table = report(rows, args.runs, args.warmup, (load0, os.getloadavg()[0]), args.browser_as_root)
     print(table)
     if args.out is not None:
         runs = "\n".join(f"    {line}" for line in lines)
-        args.out.write_text(f"# Console vs control loop (issue 17)\n\n`python bench/bench_console.py --runs "
-                            f"{args.runs}`\n\n{table}\n\nEach run:\n\n{runs}\n")
+        command = " ".join(["python bench/bench_console.py", f"--runs {args.runs}", f"--warmup {args.warmup}"]
+                           + (["--browser-as-root"] if args.browser_as_root else []))
+        args.out.write_text(f"# Console vs control loop (issue 17)\n\n`{command}`\n\n{table}\n\n{READING}\n\n"
+                            f"Each run:\n\n{runs}\n")
 
 
 if __name__ == "__main__":

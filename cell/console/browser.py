@@ -2,6 +2,7 @@
 (selenium is a dev dependency: imported here only when called)."""
 from __future__ import annotations
 
+import os
 import shutil
 from pathlib import Path
 
@@ -15,9 +16,13 @@ class BrowserMissing(RuntimeError):
     """chromium or chromedriver is not installed."""
 
 
-def headless_chromium(user_data_dir: Path, window: tuple[int, int] = (1600, 1100)):
+def headless_chromium(user_data_dir: Path, window: tuple[int, int] = (1600, 1100), raise_priority: bool = True):
     """A selenium Chrome driver on Debian's chromium and its chromedriver (never a downloaded one),
-    with a fresh profile in `user_data_dir` and a window of `window` (w, h) px."""
+    with a fresh profile in `user_data_dir` and a window of `window` (w, h) px.
+
+    Chromium run by root raises its compositor and IO threads to nice -8 (above everything else
+    at 0, a cell's streaming thread included); a user's browser cannot. `raise_priority=False`
+    runs it as a user's would: without the capability to raise its priority (setpriv)."""
     missing = [p for p in (CHROMIUM, CHROMEDRIVER) if shutil.which(p) is None]
     if missing:
         raise BrowserMissing(f"{', '.join(missing)} not found: apt-get install -y chromium chromium-driver "
@@ -26,7 +31,7 @@ def headless_chromium(user_data_dir: Path, window: tuple[int, int] = (1600, 1100
     from selenium.webdriver.chrome.service import Service
 
     options = webdriver.ChromeOptions()
-    options.binary_location = CHROMIUM
+    options.binary_location = CHROMIUM if raise_priority or os.geteuid() != 0 else _without_nice_capability(user_data_dir)
     for flag in CHROMIUM_FLAGS:
         options.add_argument(flag)
     options.add_argument(f"--window-size={window[0]},{window[1]}")
@@ -34,3 +39,15 @@ def headless_chromium(user_data_dir: Path, window: tuple[int, int] = (1600, 1100
     driver = webdriver.Chrome(service=Service(executable_path=CHROMEDRIVER), options=options)
     driver.set_page_load_timeout(20)
     return driver
+
+
+def _without_nice_capability(user_data_dir: Path) -> str:
+    """A launcher (written beside the profile) that runs chromium without CAP_SYS_NICE."""
+    setpriv = shutil.which("setpriv")
+    if setpriv is None:
+        raise BrowserMissing("setpriv (util-linux) not found: it runs chromium without the capability to raise its "
+                             "priority; apt-get install -y util-linux")
+    launcher = Path(user_data_dir).parent / f"{Path(user_data_dir).name}-chromium"
+    launcher.write_text(f'#!/bin/sh\nexec {setpriv} --inh-caps=-sys_nice --bounding-set=-sys_nice {CHROMIUM} "$@"\n')
+    launcher.chmod(0o755)
+    return str(launcher)
