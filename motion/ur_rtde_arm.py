@@ -16,8 +16,8 @@ controller interpolates each over its span, so a host period that runs late (a P
 a shared machine) does not leave the arm's target standing still; the caller's thread watches it
 with our own deadline, and the controller's RTDE watchdog (armed for the stream) stops the
 program if the host stalls. servoJ ignores the teach pendant's speed slider, so the plan's clock
-advances by the span x the controller's combined speed scaling each setpoint (rate-limited). ur-rtde's servoJ
-returns False, without raising, whenever the program is not playing (pausing, paused, stopped):
+advances by the span x the controller's combined speed scaling each setpoint (rate-limited).
+ur-rtde's servoJ returns False, without raising, whenever the program is not playing (pausing, paused, stopped):
 a refused setpoint or a runtime state other than playing freezes the plan clock at once; after a
 resume the plan is re-anchored at the planned sample nearest the measured joints and its speed
 ramps up from zero; a program that stopped is a `ProgramStopped` fault. The operator's pause from
@@ -98,8 +98,9 @@ setpoint's own step (at most qd_max x the span). A setpoint that would exceed it
 SERVO_PERIODS = 4
 """Control periods each streamed setpoint spans (its servoJ `time`, 8 ms at 500 Hz); see
 `_Slots`. The host may then be up to half of it (4 ms) late without the controller's target
-standing still, and the arm moves linearly between setpoints 8 ms apart on the plan: through
-the loopback controller at full speed, tune scene 1000 (see bench/reports/throughput.md)."""
+standing still; the controller moves the arm linearly between setpoints 8 ms apart on the plan,
+so where a plan ramps at its acceleration bound the loopback arm's acceleration at 2 ms
+resolution peaks at 1.4 x the bound (1.7 x at 6 periods; bench/reports/throughput.md)."""
 KICK_WHILE_FROZEN_S = 0.05          # watchdog kick period while a pause holds the plan (s)
 START_TOLERANCE_RAD = 1e-3           # a plan must start this close to getActualQ (rad, any joint)
 FINAL_TOLERANCE_RAD = 1e-3           # after settling, the arm must be this close to the goal (rad)
@@ -911,15 +912,10 @@ class _Schedule:
 
     ur-rtde's own idiom, `waitPeriod(initPeriod())` each period, waits dt from each period's own
     start, so every period that runs late is lost for good: on this 2-core host the loop then
-    averaged 2.03-2.6 ms a period against the controller's 2.000, and every lost period is a
-    controller tick with no new setpoint, in which the servo target stands still (measured: one
-    such tick at full speed gives the arm 13 acceleration-limit violations). Here a late period
-    shortens the next wait instead, so the setpoints keep the controller's rate. A period that
-    starts more than one period behind its slot re-anchors the schedule at its own start: the
-    missed slots are not made up in a burst (a UR keeps only the newest setpoint, so a burst
-    would be a jump along the plan); the plan's clock advances only per setpoint sent, so a
-    late period never skips part of the plan. `late` counts the periods that started late
-    (their setpoint missed its slot), `resyncs` the re-anchorings."""
+    averaged 2.03-2.6 ms a period against the controller's 2.000. Here a late period shortens
+    the next wait instead, so the loop keeps the controller's rate. A period that starts more
+    than one period behind its slot re-anchors the schedule at its own start: the missed
+    periods are not made up in a burst. (When setpoints go out is `_Slots`' business.)"""
 
     def __init__(self, control: Any, period_s: float) -> None:
         self.control = control
