@@ -35,6 +35,7 @@ import resource
 import socket
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -44,6 +45,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_rtde import _Timed  # noqa: E402  (the servoJ timer of the driver's own bench)
 
 CONDITIONS = ("no console", "console + browser", "console + browser + stalled client")
+DIAGNOSTIC = ("console without a page",)     # --conditions: the console attached, started over HTTP, no page open
 PARTS = ["nut_g"]
 TARGET = 1.10                 # issue 17: the jitter with a console within 10 % of the run without
 BOOTSTRAP_DRAWS = 2000
@@ -121,12 +123,16 @@ def one_run(condition: str, tmp: Path, browser_as_root: bool = False) -> tuple[n
             console.attach(runner)
             runner.observers[-2:] = [_timed(o, hook_s) for o in runner.observers[-2:]]   # the console's two
             console.show_live(scene.world)
-            browser = headless_chromium(tmp / f"profile-{time.monotonic_ns()}", raise_priority=browser_as_root)
-            browser.get(console.url)
-            if "stalled" in condition:
-                stalled = _stalled_client(console.port)
-            t0 = time.monotonic()
-            browser.execute_script("setTimeout(() => document.getElementById('btn-start').click(), 500)")
+            if "browser" in condition:
+                browser = headless_chromium(tmp / f"profile-{time.monotonic_ns()}", raise_priority=browser_as_root)
+                browser.get(console.url)
+                if "stalled" in condition:
+                    stalled = _stalled_client(console.port)
+                t0 = time.monotonic()
+                browser.execute_script("setTimeout(() => document.getElementById('btn-start').click(), 500)")
+            else:
+                t0 = time.monotonic()
+                threading.Timer(0.5, httpx.post, (f"{console.url}api/control/start",), {"json": {}}).start()
         else:
             t0 = time.monotonic()
         summary = runner.run()
@@ -134,16 +140,17 @@ def one_run(condition: str, tmp: Path, browser_as_root: bool = False) -> tuple[n
         if summary["final_state"] != "DONE":
             raise RuntimeError(f"{condition}: the run ended {summary['final_state']}: {summary['faults']}")
         err = _period_errors_ms(timers[0].calls, _setpoint_period_s(arm))
+        if console is not None:
+            out.update(hook_p99_us=1e6 * float(np.percentile([w for w, _ in hook_s], 99)),
+                       hook_max_us=1e6 * float(max(w for w, _ in hook_s)),
+                       hook_cpu_p99_us=1e6 * float(np.percentile([c for _, c in hook_s], 99)))
         if browser is not None:
             stats = browser.execute_script("return window.consoleStats")
             published = httpx.get(f"{console.url}api/state", timeout=10.0).json()["images"].get("live", {})
             out.update(live_fps=stats["images"]["live"] / wall, decision_images=float(stats["images"]["decision"]),
                        latency_p50_ms=1e3 * float(np.median(stats["latencies"])),
                        latency_max_ms=1e3 * float(np.max(stats["latencies"])),
-                       live_published_fps=published.get("seq", 0) / wall,
-                       hook_p99_us=1e6 * float(np.percentile([w for w, _ in hook_s], 99)),
-                       hook_max_us=1e6 * float(max(w for w, _ in hook_s)),
-                       hook_cpu_p99_us=1e6 * float(np.percentile([c for _, c in hook_s], 99)))
+                       live_published_fps=published.get("seq", 0) / wall)
     finally:
         if stalled is not None:
             stalled.close()
@@ -182,17 +189,18 @@ def _stats(err: np.ndarray) -> dict[str, float]:
             "std": float(np.std(err)), "n": float(err.size)}
 
 
-def jitter(runs: int, warmup: int, lines: list[str], browser_as_root: bool = False) -> dict:
+def jitter(runs: int, warmup: int, lines: list[str], browser_as_root: bool = False,
+           conditions: tuple[str, ...] = CONDITIONS) -> dict:
     """`warmup` rounds not counted, then `runs` rounds of the conditions, alternating; each run's
     line is appended to `lines`. Returns per condition the period errors of each counted run
     ("errors", ms) and its console figures ("figures")."""
     from cell.config import CellConfig
     from cell.rtde_cell import launch_cell_controller
 
-    rows: dict = {c: {"errors": [], "figures": []} for c in CONDITIONS}
+    rows: dict = {c: {"errors": [], "figures": []} for c in conditions}
     with tempfile.TemporaryDirectory() as tmp, launch_cell_controller(CellConfig()):
         for k in range(warmup + runs):
-            for condition in CONDITIONS:
+            for condition in conditions:
                 err, figures = one_run(condition, Path(tmp), browser_as_root)
                 label = f"warm-up {k + 1}/{warmup}" if k < warmup else f"run {k - warmup + 1}/{runs}"
                 stats = dict(_stats(err), **figures)
@@ -216,7 +224,7 @@ def paired_bootstrap(errors: dict[str, list[np.ndarray]], metric: str, draws: in
     picks = [rng.integers(0, n, n) for _ in range(draws)]
     base = [stat(np.concatenate([errors["no console"][i] for i in p])) for p in picks]
     out = {}
-    for c in CONDITIONS:
+    for c in errors:
         ratio = stat(np.concatenate(errors[c])) / stat(np.concatenate(errors["no console"]))
         boot = np.array([stat(np.concatenate([errors[c][i] for i in p])) / b for p, b in zip(picks, base)])
         lo, hi = np.percentile(boot, [2.5, 97.5])
@@ -233,29 +241,39 @@ def verdict(lo: float, hi: float, target: float = TARGET) -> str:
     return "not decided by these runs"
 
 
+def rounds_for(runs: int, lo: float, hi: float, target: float = TARGET) -> int:
+    """Rounds that would narrow a 95 % interval (lo, hi) of a ratio, got from `runs` rounds, to
+    +/- (target - 1) (in log terms: its width shrinks as one over the square root of the rounds)."""
+    half = (np.log(hi) - np.log(lo)) / 2
+    return int(np.ceil(runs * (half / np.log(target)) ** 2))
+
+
 def report(rows: dict, runs: int, warmup: int, load: tuple[float, float], browser_as_root: bool = False) -> str:
-    pooled = {c: _stats(np.concatenate(rows[c]["errors"])) for c in CONDITIONS}
+    conditions = tuple(rows)
+    pooled = {c: _stats(np.concatenate(rows[c]["errors"])) for c in conditions}
     lines = [f"servoJ period error over one cycle of `sim --through-rtde --parts {','.join(PARTS)}` at 500 Hz: "
-             f"{runs} rounds of the three conditions, alternating, after {warmup} warm-up round(s) not counted; "
+             f"{runs} rounds of the {len(conditions)} conditions, alternating, after {warmup} warm-up round(s) not counted; "
              f"periods pooled over a condition's runs; load average {load[0]:.1f} at the start, {load[1]:.1f} at "
              f"the end, on {os.cpu_count()} CPUs; the browser "
              + ("as root's (its compositor and IO threads at nice -8)" if browser_as_root
                 else "as a user's (it cannot raise its threads' priority)"), "",
-             "| metric | " + " | ".join(CONDITIONS) + " |", "|---|" + "---:|" * len(CONDITIONS)]
+             "| metric | " + " | ".join(conditions) + " |", "|---|" + "---:|" * len(conditions)]
     for key, label in (("p50", "period error p50 (ms)"), ("p99", "period error p99 (ms)"),
                        ("max", "period error max (ms)"), ("std", "period error std (ms)"), ("n", "periods")):
         lines.append(f"| {label} | " + " | ".join(f"{pooled[c][key]:.3f}" if key != "n" else f"{pooled[c][key]:.0f}"
-                                                    for c in CONDITIONS) + " |")
+                                                    for c in conditions) + " |")
     for metric in ("p99", "std"):
-        ci = paired_bootstrap({c: rows[c]["errors"] for c in CONDITIONS}, metric)
+        ci = paired_bootstrap({c: rows[c]["errors"] for c in conditions}, metric)
         lines.append(f"| {metric} vs no console (95 % interval) | " + " | ".join(
             f"{100 * (r - 1):+.1f} % ({100 * (lo - 1):+.1f} .. {100 * (hi - 1):+.1f} %)" for r, lo, hi in
-            (ci[c] for c in CONDITIONS)) + " |")
-        lines.append(f"| {metric}: the 10 % target | - | " + " | ".join(verdict(*ci[c][1:]) for c in CONDITIONS[1:])
+            (ci[c] for c in conditions)) + " |")
+        lines.append(f"| {metric}: the 10 % target | - | " + " | ".join(verdict(*ci[c][1:]) for c in conditions[1:])
                      + " |")
-    per_run = {c: [_stats(e)["p99"] for e in rows[c]["errors"]] for c in CONDITIONS}
+        lines.append(f"| {metric}: rounds for a +/-10 % interval (estimate) | - | " + " | ".join(
+            f"{rounds_for(runs, *ci[c][1:])}" for c in conditions[1:]) + " |")
+    per_run = {c: [_stats(e)["p99"] for e in rows[c]["errors"]] for c in conditions}
     lines.append("| p99 of single runs, min .. max (ms) | " + " | ".join(
-        f"{min(per_run[c]):.2f} .. {max(per_run[c]):.2f}" for c in CONDITIONS) + " |")
+        f"{min(per_run[c]):.2f} .. {max(per_run[c]):.2f}" for c in conditions) + " |")
     for key, label in (("live_fps", "live images received by the browser (/s)"),
                        ("live_published_fps", "live images published (/s)"),
                        ("decision_images", "decision images received"),
@@ -267,7 +285,7 @@ def report(rows: dict, runs: int, warmup: int, load: tuple[float, float], browse
                        ("console_cpu", "CPU of the console's process and its render process (cores, start included)"),
                        ("browser_cpu", "CPU of the browser (chromedriver and what it waited for; cores)")):
         cells = []
-        for c in CONDITIONS:
+        for c in conditions:
             values = [f[key] for f in rows[c]["figures"] if key in f]
             if not values:
                 cells.append("-")
@@ -315,6 +333,9 @@ def main() -> None:
     ap.add_argument("--browser-as-root", action="store_true",
                     help="let chromium raise its threads to nice -8 as it does when run by root (by default it "
                          "runs as a user's browser does, without that capability)")
+    ap.add_argument("--conditions", default=",".join(CONDITIONS),
+                    help=f"the conditions, comma-separated, 'no console' first (default: the three above; also "
+                         f"{', '.join(repr(c) for c in DIAGNOSTIC)})")
     ap.add_argument("--out", type=Path, default=None, help="also write the report here (markdown)")
     ap.add_argument("--screenshot", type=Path, default=None, help="only save the page's screenshot here")
     args = ap.parse_args()
@@ -323,15 +344,20 @@ def main() -> None:
         return
     if args.runs < 2:
         ap.error("--runs must be at least 2 (the interval resamples rounds)")
+    conditions = tuple(c.strip() for c in args.conditions.split(","))
+    unknown = [c for c in conditions if c not in CONDITIONS + DIAGNOSTIC]
+    if unknown or conditions[0] != "no console":
+        ap.error(f"--conditions: 'no console' first, then of {', '.join(CONDITIONS[1:] + DIAGNOSTIC)}; got {args.conditions!r}")
     lines: list[str] = []
     load0 = os.getloadavg()[0]
-    rows = jitter(args.runs, args.warmup, lines, args.browser_as_root)
+    rows = jitter(args.runs, args.warmup, lines, args.browser_as_root, conditions)
     table = report(rows, args.runs, args.warmup, (load0, os.getloadavg()[0]), args.browser_as_root)
     print(table)
     if args.out is not None:
         runs = "\n".join(f"    {line}" for line in lines)
         command = " ".join(["python bench/bench_console.py", f"--runs {args.runs}", f"--warmup {args.warmup}"]
-                           + (["--browser-as-root"] if args.browser_as_root else []))
+                           + (["--browser-as-root"] if args.browser_as_root else [])
+                           + ([f"--conditions '{args.conditions}'"] if conditions != CONDITIONS else []))
         args.out.write_text(f"# Console vs control loop (issue 17)\n\n`{command}`\n\n{table}\n\n{READING}\n\n"
                             f"Each run:\n\n{runs}\n")
 

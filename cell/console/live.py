@@ -4,8 +4,8 @@ process of its own.
 Rendering 1280 x 720 with MuJoCo's software GL as the camera does (4x multisampling, 4096 px
 shadow maps) costs about 0.36 s of CPU a frame on the development machine. So the live view is a
 preview render (no multisampling, shadows or reflections: about 0.05 s a frame; the cell's
-decisions are made, and drawn, on the camera's own full render) made in a child process at a
-the lowest scheduling priority (`RENDER_NICE`), with its own copy of the
+decisions are made, and drawn, on the camera's own full render) made in a child process, below
+every ordinary process as the console's own (process.lowest_priority), with its own copy of the
 world, built from the WorldSpec of the scene the cell shows (cell.console.link.CellLink.show).
 While a page is open, the relay asks the cell for the joint positions (`qpos`: a copy the cell's
 link thread reads off the arrays the runner steps) `fps` times a second and sends them with the
@@ -32,7 +32,6 @@ import numpy as np
 from cell.console.client import CellClient, CellGone
 
 LIVE_FPS = 4.0
-RENDER_NICE = 19           # nice increment (clamped at 19, the lowest priority): the cores go to the cell's and the server's first
 CHILD_START_TIMEOUT_S = 30.0
 
 
@@ -74,7 +73,7 @@ class LiveView:
                         continue
                     if child is None:
                         ours, theirs = ctx.Pipe()
-                        child = ctx.Process(target=_render_process, args=(theirs, RENDER_NICE),
+                        child = ctx.Process(target=_render_process, args=(theirs,),
                                             name="console-live-render", daemon=True)
                         child.start()
                         theirs.close()
@@ -119,8 +118,8 @@ class LiveView:
         self._thread.join(timeout=10.0)
 
 
-def _render_process(conn, nice: int) -> None:
-    """The child, at `nice` (a Linux nice increment): per ("scene", spec, camera) its own SimWorld
+def _render_process(conn) -> None:
+    """The child, below every ordinary process (it inherits the console's SCHED_IDLE): per ("scene", spec, camera) its own SimWorld
     (answered with the camera's (width, height)), per ("frame", caption, qpos) the camera at those
     joints with the caption drawn (answered with the JPEG; joints equal to the last frame's are
     not rendered again, only captioned); None ends it, as does the relay's end closing."""
@@ -133,7 +132,6 @@ def _render_process(conn, nice: int) -> None:
     from sim.world import WRIST_CAMERA, SimWorld
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C is the cell's: this ends with the console
-    os.nice(nice)
     renderer = rendered = None                    # rendered: (qpos, BGR image) of the last render
     try:
         while True:
