@@ -95,12 +95,14 @@ speed x 15 ms: 25 mrad at the cell's 1.6 rad/s) stays under it, and it is half t
 (`SERVO_PERIODS`) beyond the one the arm is pursuing, so the bound is this plus that
 setpoint's own step (at most qd_max x the span). A setpoint that would exceed it is held back
 (the plan waits for the arm, `catch_up_s`), then the motion aborts (`StreamDiverged`)."""
-SERVO_PERIODS = 4
-"""Control periods each streamed setpoint spans (its servoJ `time`, 8 ms at 500 Hz); see
-`_Slots`. The host may then be up to half of it (4 ms) late without the controller's target
-standing still; the controller moves the arm linearly between setpoints 8 ms apart on the plan,
-so where a plan ramps at its acceleration bound the loopback arm's acceleration at 2 ms
-resolution peaks at 1.4 x the bound (1.7 x at 6 periods; bench/reports/throughput.md)."""
+SERVO_PERIODS = 6
+"""Control periods each streamed setpoint spans (its servoJ `time`, 12 ms at 500 Hz); see
+`_Slots`. The host may then be up to half of it (6 ms) late without the controller's target
+standing still (4 periods left 2-4x more late setpoints on this shared host: 59 and 223
+acceleration violations against 4 and 65 over six moves at speeds 0.5 and 1.0); the
+controller moves the arm linearly between setpoints 12 ms apart on the plan, so where a plan
+ramps at its acceleration bound the loopback arm's acceleration at 2 ms resolution peaks at
+1.7 x the bound (1.4 x at 4 periods, 1.01 x at 1; bench/reports/throughput.md)."""
 KICK_WHILE_FROZEN_S = 0.05          # watchdog kick period while a pause holds the plan (s)
 START_TOLERANCE_RAD = 1e-3           # a plan must start this close to getActualQ (rad, any joint)
 FINAL_TOLERANCE_RAD = 1e-3           # after settling, the arm must be this close to the goal (rad)

@@ -28,7 +28,9 @@ from cell.records import RunRecorder, new_run_dir  # noqa: E402
 from cell.rtde_cell import HOST, launch_cell_controller, rtde_devices  # noqa: E402
 from cell.sim_cell import build_sim_scene  # noqa: E402
 from cell.sim_enroll import enroll_from_simulation  # noqa: E402
+from motion import load_arm_spec  # noqa: E402
 from motion.transforms import pose_vector_from_T  # noqa: E402
+from motion.ur_rtde_arm import MAX_SETPOINT_GAP_RAD, SERVO_PERIODS  # noqa: E402
 from sim.d455 import TRUE_T_FLANGE_CAM  # noqa: E402
 import loopback_helpers as loopback  # noqa: E402
 from loopback_helpers import hang_guard  # noqa: E402
@@ -37,6 +39,7 @@ ENROLLED = ("nut_f", "nut_g", "screw_e", "screw_f", "screw_g", "screw_h")
 CLASSES = ("nut_g", "screw_f")
 SEED = 7
 CONFIG = CellConfig(min_posterior=0.5)        # as tests/test_cell_through_rtde.py (4-view inventory)
+MODEL_SPEC = load_arm_spec(CONFIG.robot_model)
 TEST_TIMEOUT_S = 150.0
 
 
@@ -144,14 +147,16 @@ def test_emergency_stop_mid_hover_then_operator_recovery_points_every_part(recog
 def test_pause_held_2s_mid_hover_then_play_completes_the_cycle(recognizer, tmp_path):
     """A pendant pause held 2 s in the middle of the first hover, then play: the hover completes,
     no fault, every part pointed within 3 mm, and over the whole run no servoJ setpoint reached the
-    controller more than 0.05 rad from the measured joints (recorded on the controller side)."""
+    controller more than 0.05 rad (plus its own step, a servoJ span of the cell's speed) from the
+    measured joints (recorded on the controller side)."""
     with hang_guard(TEST_TIMEOUT_S):
         summary, cycles, seen, _, _ = run_cell(recognizer, tmp_path, [(0.4, "sim pendant pause"),
                                                                      (2.4, "sim pendant play")])
     print(f"\npause 2 s mid-hover: cycles {[c['outcome'] for c in cycles]}; {seen['setpoints']} setpoints, "
           f"max |setpoint - actual q| {seen['servo_gap']:.4f} rad")
     assert seen["faulted"] is None and summary["faults"] == []
-    assert seen["setpoints"] > 1000 and seen["servo_gap"] <= 0.05
+    step = float(MODEL_SPEC.qd_max.max()) * CONFIG.speed_fraction * SERVO_PERIODS * 0.002
+    assert seen["setpoints"] > 1000 / SERVO_PERIODS and seen["servo_gap"] <= MAX_SETPOINT_GAP_RAD + step
     assert summary["final_state"] == "DONE" and summary["identified"] == len(CLASSES) and summary["wrong"] == 0
     assert cycles[0]["outcome"] == "identified"             # the paused hover itself completed
     assert max(c["pointing_error_mm"] for c in cycles if c["outcome"] == "identified") < 3.0
