@@ -8,7 +8,8 @@ controller), in three conditions, alternating:
 - `no console`: the plain run;
 - `console + browser`: the console attached (its process: the server's state pushes, the
   decision images drawn and encoded, the live wrist camera rendered at 1280 x 720 in its render
-  process; in the cell's: the link) and one headless chromium showing the page, which presses Start;
+  process; in the cell's: the link) and one headless chromium showing the page, which presses
+  Start once the page shows the state and a live image and has idled SETTLE_S;
 - `console + browser + stalled client`: the same, plus a WebSocket client that connects and then
   never reads (a vanished browser: its socket fills and the server's send to it waits; a bare
   socket, no thread in the cell's process).
@@ -45,10 +46,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_rtde import _Timed  # noqa: E402  (the servoJ timer of the driver's own bench)
 
 CONDITIONS = ("no console", "console + browser", "console + browser + stalled client")
-DIAGNOSTIC = ("console without a page",)     # --conditions: the console attached, started over HTTP, no page open
+DIAGNOSTIC = ("console without a page",     # --conditions: the console attached, started over HTTP, no page open
+              "console + browser without the live camera")   # the page open, no scene shown (nothing rendered)
 PARTS = ["nut_g"]
 TARGET = 1.10                 # issue 17: the jitter with a console within 10 % of the run without
 BOOTSTRAP_DRAWS = 2000
+SETTLE_S = 3.0                # the page open and idle this long before Start (s)
 READING = """How to read it: the jitter is the servoJ period error of the streaming thread. A run's own p99
 moves by a factor of two from one run to the next on the same machine (the `p99 of single runs`
 row), so one run per condition, or a median of three, cannot tell 10 % apart. The figures above
@@ -122,14 +125,18 @@ def one_run(condition: str, tmp: Path, browser_as_root: bool = False) -> tuple[n
             console = Console(port=0).start()
             console.attach(runner)
             runner.observers[-2:] = [_timed(o, hook_s) for o in runner.observers[-2:]]   # the console's two
-            console.show_live(scene.world)
+            if "without the live camera" not in condition:
+                console.show_live(scene.world)
             if "browser" in condition:
                 browser = headless_chromium(tmp / f"profile-{time.monotonic_ns()}", raise_priority=browser_as_root)
                 browser.get(console.url)
                 if "stalled" in condition:
                     stalled = _stalled_client(console.port)
+                _settle(browser, live="without the live camera" not in condition)
+                before = browser.execute_script("return window.consoleStats.images.live")
+                published0 = httpx.get(f"{console.url}api/state", timeout=10.0).json()["images"].get("live", {})
                 t0 = time.monotonic()
-                browser.execute_script("setTimeout(() => document.getElementById('btn-start').click(), 500)")
+                browser.execute_script("document.getElementById('btn-start').click()")
             else:
                 t0 = time.monotonic()
                 threading.Timer(0.5, httpx.post, (f"{console.url}api/control/start",), {"json": {}}).start()
@@ -147,10 +154,11 @@ def one_run(condition: str, tmp: Path, browser_as_root: bool = False) -> tuple[n
         if browser is not None:
             stats = browser.execute_script("return window.consoleStats")
             published = httpx.get(f"{console.url}api/state", timeout=10.0).json()["images"].get("live", {})
-            out.update(live_fps=stats["images"]["live"] / wall, decision_images=float(stats["images"]["decision"]),
+            out.update(live_fps=(stats["images"]["live"] - before) / wall,
+                       decision_images=float(stats["images"]["decision"]),
                        latency_p50_ms=1e3 * float(np.median(stats["latencies"])),
                        latency_max_ms=1e3 * float(np.max(stats["latencies"])),
-                       live_published_fps=published.get("seq", 0) / wall)
+                       live_published_fps=(published.get("seq", 0) - published0.get("seq", 0)) / wall)
     finally:
         if stalled is not None:
             stalled.close()
@@ -164,6 +172,18 @@ def one_run(condition: str, tmp: Path, browser_as_root: bool = False) -> tuple[n
         out["browser_cpu"] = (children1 - children0) / wall
         out["console_cpu"] = (_children_cpu_s() - children1) / wall
     return err, out
+
+
+def _settle(browser, live: bool) -> None:
+    """Wait until the page shows the state (and, with `live`, a live image), then SETTLE_S more:
+    the run starts with the browser and the console's processes open and idle, as an operator's
+    page would be, not while chromium and the render process are still starting (seconds of CPU)."""
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    WebDriverWait(browser, 60, poll_frequency=0.1).until(lambda d: d.execute_script(
+        "return document.getElementById('state').textContent === 'INIT'"
+        + (" && window.consoleStats.images.live > 0" if live else "")))
+    time.sleep(SETTLE_S)
 
 
 def _stalled_client(port: int) -> socket.socket:
