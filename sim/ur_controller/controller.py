@@ -27,7 +27,7 @@ from sim.layout import HOME_Q
 from sim.ur_controller.dashboard import DashboardServer
 from sim.ur_controller.fastkin import TcpKinematics
 from sim.ur_controller.interpreter import ControlScript, ScriptFault, is_rtde_control_script, register_offsets
-from sim.ur_controller.motions import Hold, Motion, MotionFault, Stop
+from sim.ur_controller.motions import Hold, Motion, MotionFault, Servo, Stop
 from sim.ur_controller.net import require_loopback
 from sim.ur_controller.rtde_server import RtdeServer
 from sim.ur_controller.script_server import ScriptServer
@@ -52,6 +52,21 @@ CATCH_UP_YIELD_S = 5e-5                     # a catching-up tick first sleeps th
 HISTORY_CYCLES = 1000
 SERVO_QUEUE_MAX = 2000                      # servoJ setpoints buffered (4 s at 500 Hz)
 GRAVITY = np.array([0.0, 0.0, 9.81])
+
+
+def pace_action(delay_s: float, servoing: bool) -> str:
+    """What the 500 Hz loop does before its next tick, due in delay_s (s; negative: late):
+    "sleep" until it; "catch up" (run it now; a tick or more behind, up to MAX_CATCH_UP_S);
+    "resync" (restart the clock from now, the lost ticks dropped) when further behind, and while
+    servoJ streams (`servoing`) as soon as a whole tick is lost: the client paces its setpoints
+    on this clock (ur-rtde's timestamp), and ticks run back to back would pass the takes of
+    setpoints it could not yet see due; a real controller never runs late, so here its clock
+    slips instead of bursting."""
+    if delay_s > 0:
+        return "sleep"
+    if delay_s < -MAX_CATCH_UP_S or (servoing and delay_s < -DT):
+        return "resync"
+    return "catch up"
 
 
 class Controller:
@@ -663,9 +678,10 @@ class Controller:
                     self._check_lifetime(now)
                 t_next += DT
                 delay = t_next - time.monotonic()
-                if delay > 0:
+                action = pace_action(delay, isinstance(self.motion, Servo))
+                if action == "sleep":
                     time.sleep(delay)
-                elif delay < -MAX_CATCH_UP_S:
+                elif action == "resync":
                     self.overruns += 1
                     t_next = time.monotonic()
                 else:
