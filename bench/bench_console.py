@@ -272,7 +272,8 @@ def report(rows: dict, runs: int, warmup: int, load: tuple[float, float], browse
     conditions = tuple(rows)
     pooled = {c: _stats(np.concatenate(rows[c]["errors"])) for c in conditions}
     lines = [f"servoJ period error over one cycle of `sim --through-rtde --parts {','.join(PARTS)}` at 500 Hz: "
-             f"{runs} rounds of the {len(conditions)} conditions, alternating, after {warmup} warm-up round(s) not counted; "
+             f"{runs} rounds of the {len(conditions)} conditions, alternating, after {warmup} warm-up round(s) "
+             "not counted; "
              f"periods pooled over a condition's runs; load average {load[0]:.1f} at the start, {load[1]:.1f} at "
              f"the end, on {os.cpu_count()} CPUs; the browser "
              + ("as root's (its compositor and IO threads at nice -8)" if browser_as_root
@@ -367,7 +368,8 @@ def main() -> None:
     conditions = tuple(c.strip() for c in args.conditions.split(","))
     unknown = [c for c in conditions if c not in CONDITIONS + DIAGNOSTIC]
     if unknown or conditions[0] != "no console":
-        ap.error(f"--conditions: 'no console' first, then of {', '.join(CONDITIONS[1:] + DIAGNOSTIC)}; got {args.conditions!r}")
+        ap.error(f"--conditions: 'no console' first, then of {', '.join(CONDITIONS[1:] + DIAGNOSTIC)}; "
+                 f"got {args.conditions!r}")
     lines: list[str] = []
     load0 = os.getloadavg()[0]
     rows = jitter(args.runs, args.warmup, lines, args.browser_as_root, conditions)

@@ -31,7 +31,8 @@ def headless_chromium(user_data_dir: Path, window: tuple[int, int] = (1600, 1100
     from selenium.webdriver.chrome.service import Service
 
     options = webdriver.ChromeOptions()
-    options.binary_location = CHROMIUM if raise_priority or os.geteuid() != 0 else _without_nice_capability(user_data_dir)
+    as_user = not raise_priority and os.geteuid() == 0
+    options.binary_location = _without_nice_capability(user_data_dir) if as_user else CHROMIUM
     for flag in CHROMIUM_FLAGS:
         options.add_argument(flag)
     options.add_argument(f"--window-size={window[0]},{window[1]}")

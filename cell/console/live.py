@@ -4,9 +4,9 @@ process of its own.
 Rendering 1280 x 720 with MuJoCo's software GL as the camera does (4x multisampling, 4096 px
 shadow maps) costs about 0.36 s of CPU a frame on the development machine. So the live view is a
 preview render (no multisampling, shadows or reflections: about 0.05 s a frame; the cell's
-decisions are made, and drawn, on the camera's own full render) made in a child process, below
-every ordinary process as the console's own (process.lowest_priority), with its own copy of the
-world, built from the WorldSpec of the scene the cell shows (cell.console.link.CellLink.show).
+decisions are made, and drawn, on the camera's own full render) made in a child process
+below every ordinary process (`lowest_priority`: the cell's threads always first), with its own
+copy of the world, built from the WorldSpec of the scene the cell shows (cell.console.link.CellLink.show).
 While a page is open, the relay asks the cell for the joint positions (`qpos`: a copy the cell's
 link thread reads off the arrays the runner steps) `fps` times a second and sends them with the
 caption (the cell's state) to the child, which runs the kinematics, renders the wrist D455 (or
@@ -118,9 +118,19 @@ class LiveView:
         self._thread.join(timeout=10.0)
 
 
+def lowest_priority() -> None:
+    """Run this process below every ordinary one: Linux's SCHED_IDLE, which gets the cores only
+    when nothing else wants them, however niced the others are (a cell run under `nice -n 19`
+    included); a nice of 19 where that policy is missing."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+    except (AttributeError, OSError):
+        os.nice(19)
+
+
 def _render_process(conn) -> None:
-    """The child, below every ordinary process (it inherits the console's SCHED_IDLE): per ("scene", spec, camera) its own SimWorld
-    (answered with the camera's (width, height)), per ("frame", caption, qpos) the camera at those
+    """The child, below every ordinary process (lowest_priority): per ("scene", spec, camera) its
+    own SimWorld (answered with the camera's (width, height)), per ("frame", caption, qpos) the camera at those
     joints with the caption drawn (answered with the JPEG; joints equal to the last frame's are
     not rendered again, only captioned); None ends it, as does the relay's end closing."""
     os.environ["LP_NUM_THREADS"] = "1"         # Mesa's software GL on one core at a time, not every core in bursts
@@ -132,6 +142,7 @@ def _render_process(conn) -> None:
     from sim.world import WRIST_CAMERA, SimWorld
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C is the cell's: this ends with the console
+    lowest_priority()
     renderer = rendered = None                    # rendered: (qpos, BGR image) of the last render
     try:
         while True:

@@ -6,8 +6,9 @@ its decision drawing and JPEG encoding, the live view's relay and its render pro
 WebSocket fan-out. The main thread reads the cell's events and hands them to the hub; the end of
 those events (the cell closed the link, or its process ended in any way) ends this process.
 Ctrl-C in the terminal is the cell's to handle (it stops the arm first): this process ignores it
-and ends after the cell. It runs below every ordinary process (`lowest_priority`), so the cell's
-threads get the cores first.
+and ends after the cell. It runs at `CONSOLE_NICE` (its little work: the pushes, JSON, drawing
+a decision), its live view's render process, the heavy part, below every ordinary process
+(live.py).
 
 Started as `python -m cell.console.process EVENTS REQUESTS REPLIES` with the three pipes' file
 descriptors (this process's ends); the settings (host, port, token, page facts) come as the first
@@ -32,13 +33,14 @@ from cell.console.client import CellClient
 from cell.console.hub import ConsoleHub
 from cell.console.live import LiveView
 
+CONSOLE_NICE = 10          # Linux nice increment: the cell's threads (nice 0) preempt this process at once
 SERVER_STOP_S = 5.0
 
 
 def serve(events_fd: int, requests_fd: int, replies_fd: int) -> int:
     """Run the console until the cell's events end; the exit status (0, or 2 when it could not listen)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    lowest_priority()
+    os.nice(CONSOLE_NICE)
     frame = wire.recv(events_fd)
     if frame is None:                                 # the cell ended before it said how to listen
         return 1
@@ -85,16 +87,6 @@ def serve(events_fd: int, requests_fd: int, replies_fd: int) -> int:
         hub.close()
         client.close()
     return 0
-
-
-def lowest_priority() -> None:
-    """Run this process (and what it starts) below every ordinary one: Linux's SCHED_IDLE, which
-    gets the cores only when nothing else wants them, however niced the others are (a cell run
-    under `nice -n 19` included); a nice of 19 where that policy is missing."""
-    try:
-        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
-    except (AttributeError, OSError):
-        os.nice(19)
 
 
 def _listen(host: str, port: int) -> socket.socket:
