@@ -57,6 +57,7 @@ from motion.checks import PlanChecker, check_limits
 from motion.errors import PlanRejected
 from motion.executed import MeasuredMotion
 from motion.kinematics import ArmModel
+from motion.realtime import STREAM_PRIORITY, make_current_thread_realtime
 from motion.trajectory import CONTROL_PERIOD_S, JointLimits, Plan, validate_speed_fraction
 from motion.transforms import T_from_pose_vector, inv_T, pose_vector_from_T
 
@@ -269,7 +270,7 @@ class UrRtdeArm:
                  final_tolerance_rad: float = FINAL_TOLERANCE_RAD, scaling_ramp_s: float = 1.0,
                  max_pause_s: float = 60.0, catch_up_s: float = 0.5, recovery_timeout_s: float = 10.0,
                  watchdog_hz: float = WATCHDOG_HZ, servo_periods: int = SERVO_PERIODS,
-                 rtde_flags: int | None = None,
+                 realtime_priority: int = STREAM_PRIORITY, rtde_flags: int | None = None,
                  operator: Callable[[str], bool] | None = None,
                  backend: UrRtdeBackend | None = None) -> None:
         if series not in CONTROL_PERIOD_S:
@@ -295,6 +296,9 @@ class UrRtdeArm:
             raise ValueError(f"servoJ gain must be in [100, 2000], got {gain!r}")
         if not isinstance(servo_periods, int) or not 1 <= servo_periods <= 10:
             raise ValueError(f"servo_periods must be an int in [1, 10] control periods, got {servo_periods!r}")
+        if not isinstance(realtime_priority, int) or not 0 <= realtime_priority <= 99:
+            raise ValueError(f"realtime_priority must be an int in [0, 99] (SCHED_FIFO; 0: normal priority), "
+                             f"got {realtime_priority!r}")
         self.host = host
         self.model = model
         self.series = series
@@ -315,6 +319,7 @@ class UrRtdeArm:
         self.recovery_timeout_s = float(recovery_timeout_s)
         self.watchdog_hz = float(watchdog_hz)
         self.servo_periods = servo_periods
+        self.realtime_priority = realtime_priority
         self.rtde_flags = rtde_flags
         self.operator = operator
         self.backend = backend if backend is not None else UrRtdeBackend()
@@ -1028,6 +1033,7 @@ class _Stream:
         self.measured_q: list[np.ndarray] = []
 
     def run(self) -> None:
+        make_current_thread_realtime(self.arm.realtime_priority)
         try:
             self.report = self._stream()
         except ArmError as err:                      # ours, already typed (ArmError is a RuntimeError)

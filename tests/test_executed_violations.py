@@ -239,7 +239,7 @@ LOOPBACK_HOST = "127.0.0.73"       # a loopback address of its own: no clash wit
 def test_ur_rtde_arm_records_actual_q_on_the_controller_clock():
     pytest.importorskip("rtde_control")
     import loopback_helpers as loopback
-    from motion.ur_rtde_arm import UrRtdeArm
+    from motion.ur_rtde_arm import SERVO_PERIODS, UrRtdeArm
     from sim.ur_controller import launch
 
     speed = 0.5
@@ -254,8 +254,11 @@ def test_ur_rtde_arm_records_actual_q_on_the_controller_clock():
         finally:
             proc.stop()
     m = report.measured
+    span = SERVO_PERIODS * DT                                 # one streamed setpoint's servoJ time
     assert np.all(np.diff(m.t_s) > 0) and m.t_s[0] == 0.0
-    assert plan.duration <= m.t_s[-1] < plan.duration + 1.5   # the stream, then the settling
+    # the stream, then the settling; the last spans of the plan's ramp-down lie inside the final
+    # tolerance, so the settling may end up to two spans before the plan's duration
+    assert plan.duration - 2 * span <= m.t_s[-1] < plan.duration + 1.5
     assert len(m) > 0.25 * plan.duration / DT                 # the periods the loop kept up with (66-85 % here)
     np.testing.assert_allclose(m.q_rad[-1], goal, atol=1e-3)
     found = executed_violations(m, LIM)
@@ -264,6 +267,9 @@ def test_ur_rtde_arm_records_actual_q_on_the_controller_clock():
     assert found.position == found.velocity == 0
     steps = np.diff(m.t_s)
     v = np.abs(np.diff(m.q_rad, axis=0)) / steps[:, None]
+    # a setpoint skipped along the plan (two within one span: the controller keeps the newest)
+    # would move the arm twice the plan's speed for a span
+    assert (v / LIM.qd_max).max() < 1.2 * np.abs(plan.qd / LIM.qd_max).max()
     print(f"\nloopback: {len(m)} samples over {m.t_s[-1]:.3f} s (median step {np.median(steps) * 1e3:.2f} ms); "
           f"peak velocity / qd_max {(v / LIM.qd_max).max():.4f} (plan {np.abs(plan.qd / LIM.qd_max).max():.4f}); "
           f"{found}")

@@ -3,6 +3,8 @@ stream logic against a recording stand-in of ur-rtde. The speed slider, refused 
 emergency stop and the stop deceleration run through the loopback controller and the real client
 (tests/test_ur_controller_driver.py); the stand-in stays for what that controller cannot do (a hung
 call, a stalled arm)."""
+import os
+import resource
 import socket
 import subprocess
 import sys
@@ -21,6 +23,7 @@ from motion.transforms import make_T, pose_vector_from_T, rot_x
 from motion import ur_rtde_arm
 from motion.ur_rtde_arm import (MAX_SETPOINT_GAP_RAD, SERVO_PERIODS, WATCHDOG_HZ, MotionIncomplete,
                                 ProgramStopped, StreamDiverged, UrRtdeArm, UrRtdeBackend, _Worker, probe_rtde)
+from motion.realtime import STREAM_PRIORITY
 from motion.transforms import T_from_pose_vector
 
 MODEL = ArmModel.from_name("ur5e", T_flange_tcp=make_T(p=[0.0, 0.0, 0.05]))
@@ -59,6 +62,7 @@ class FakeUR:
         self.bias = np.zeros(6)
         self.gaps = []             # |accepted setpoint - q| when it was accepted
         self.threads = set()       # threads servoJ was called on
+        self.policies = set()      # their scheduling policies (os.SCHED_*)
         self.watchdog = []         # setWatchdog frequencies, in order
         self.kicks = 0
         self.refused = 0
@@ -126,6 +130,7 @@ class FakeControl:
             ur.refused += 1                              # ur-rtde: False, no exception
             return False
         ur.threads.add(threading.get_ident())
+        ur.policies.add(os.sched_getscheduler(0))
         ur.servo_times.append(t)
         ur.servo_ticks.append(ur.ticks)
         ur.gaps.append(float(np.abs(np.array(q) - ur.q).max()))
@@ -195,7 +200,7 @@ def fake():
     and setpoints one to one); the default span is tested on `fake_spans`."""
     ur = FakeUR()
     arm = UrRtdeArm("192.0.2.10", MODEL, checker=PlanChecker(MODEL), backend=FakeBackend(ur),
-                    call_timeout_s=0.5, retry_delay_s=0.01, servo_periods=1)
+                    call_timeout_s=0.5, retry_delay_s=0.01, servo_periods=1, realtime_priority=0)
     arm.connect()
     yield arm, ur
     arm.close()
@@ -232,7 +237,7 @@ def fake_spans():
     """The driver with its default servoJ span (SERVO_PERIODS control periods a setpoint)."""
     ur = FakeUR()
     arm = UrRtdeArm("192.0.2.10", MODEL, checker=PlanChecker(MODEL), backend=FakeBackend(ur),
-                    call_timeout_s=0.5, retry_delay_s=0.01)
+                    call_timeout_s=0.5, retry_delay_s=0.01, realtime_priority=0)
     arm.connect()
     yield arm, ur
     arm.close()
@@ -279,6 +284,22 @@ def test_a_late_period_waits_on_the_plan_without_skipping_or_bursting(fake_spans
     assert gap.max() >= 15                               # the stall is in the stream once ...
     assert np.sum(gap > SERVO_PERIODS + 1) == 1
     assert gap[1:].min() >= SERVO_PERIODS - 1            # ... and no burst after it
+
+
+def test_the_streaming_thread_asks_for_realtime_priority(fake):
+    """The servoJ loop runs under SCHED_FIFO where the OS allows it (root, or RLIMIT_RTPRIO), at
+    normal priority with a warning where not; realtime_priority=0 (the fixture's: this fake never
+    sleeps, so a real-time loop would spin a core) leaves it alone."""
+    arm, ur = fake
+    arm.realtime_priority = STREAM_PRIORITY
+    arm.execute(plan_to([0.4, 0.1, 0.3]))
+    soft = resource.getrlimit(resource.RLIMIT_RTPRIO)[0]
+    allowed = os.geteuid() == 0 or soft == resource.RLIM_INFINITY or soft >= STREAM_PRIORITY
+    assert ur.policies == {os.SCHED_FIFO if allowed else os.SCHED_OTHER}
+    ur.policies.clear()
+    arm.realtime_priority = 0
+    arm.execute(plan_to([0.4, 0.1, 0.4], q0=arm.q()))
+    assert ur.policies == {os.SCHED_OTHER}
 
 
 def test_protective_stop_mid_plan_latches_until_unlocked(fake):

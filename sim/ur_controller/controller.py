@@ -23,6 +23,7 @@ import time
 import numpy as np
 
 from motion import ArmModel
+from motion.realtime import LOOPBACK_CONTROLLER_PRIORITY, make_current_thread_realtime
 from sim.layout import HOME_Q
 from sim.ur_controller.dashboard import DashboardServer
 from sim.ur_controller.fastkin import TcpKinematics
@@ -654,7 +655,10 @@ class Controller:
             s.stop()
 
     def run(self, on_ready=None) -> str:
-        """Serve until shutdown; returns the reason. `on_ready()` is called once listening."""
+        """Serve until shutdown; returns the reason. `on_ready()` is called once listening. The
+        process's threads run under SCHED_FIFO where allowed: a real controller has its own CPU,
+        and this one shares the host's with the cell (and a browser)."""
+        make_current_thread_realtime(LOOPBACK_CONTROLLER_PRIORITY, "the loopback controller")
         self.start_servers()
         if on_ready is not None:
             on_ready()
