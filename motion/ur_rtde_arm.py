@@ -246,6 +246,10 @@ class UrRtdeBackend:
     def dashboard(self, host: str) -> Any:
         return _import_dashboard().DashboardClient(host)
 
+    def host_clock(self) -> float:
+        """The host's monotonic clock (s), which `_Slots` reads the controller's time from."""
+        return time.monotonic()
+
 
 class UrRtdeArm:
     """A UR arm (e-Series at 500 Hz or CB3 at 125 Hz) driven through ur-rtde.
@@ -962,10 +966,21 @@ class _Slots:
     or early. Never two within a span (the controller keeps only the newest: two would skip
     one, a jump along the plan). A setpoint sent after its take missed it: the controller ran
     the previous one again for a span, so every later slot moves by the spans missed (the plan
-    waits for the host: nothing is made up, nothing skipped). The first setpoint is due at once."""
+    waits for the host: nothing is made up, nothing skipped). The first setpoint is due at once.
+
+    The controller time the host reads (`getTimestamp`: the newest package it has received) is
+    stale after a host stall, and a setpoint found due on a stale reading looks on time when it
+    is late, so the next, due on a fresh reading, could reach the controller before it took the
+    late one (it keeps only the newest: a skip along the plan, twice the speed for a span). So
+    the slots run on the controller's time as the host's clock gives it: host time less the
+    smallest (host - controller) offset seen in the stream (the freshest package's), which no
+    stale reading can hold back. One offset per stream: a plan lasts seconds, over which a
+    controller's clock and the host's drift apart by microseconds.
+    """
 
     def __init__(self, span_s: float, period_s: float) -> None:
         self.span, self.period = span_s, period_s
+        self.offset: float | None = None      # min over the stream of host - controller time (s)
         self.restart()
 
     def restart(self) -> None:
@@ -974,11 +989,14 @@ class _Slots:
         self.j = 0
         self.now = 0.0
 
-    def due(self, t_controller_s: float) -> bool:
-        """Whether the next setpoint is due at controller time t_controller_s (s; it ticks in
-        whole periods, so the comparisons allow half of one)."""
-        self.now = t_controller_s
-        return self.t0 is None or t_controller_s > self.t0 + (self.j - 0.5) * self.span + 0.5 * self.period
+    def due(self, t_controller_s: float, host_s: float) -> bool:
+        """Whether the next setpoint is due, given a reading of the controller's clock
+        t_controller_s (s; it ticks in whole periods, so the comparisons allow half of one) taken
+        at host time host_s (monotonic s)."""
+        lag = host_s - t_controller_s
+        self.offset = lag if self.offset is None else min(self.offset, lag)
+        self.now = host_s - self.offset
+        return self.t0 is None or self.now > self.t0 + (self.j - 0.5) * self.span + 0.5 * self.period
 
     def sent(self) -> None:
         """The setpoint found due by the last `due` was sent."""
@@ -1133,7 +1151,7 @@ class _Stream:
                 tau, q_prev = self._reanchor(tau, q_meas)
                 scaling, frozen_since = 0.0, None
                 slots.restart()
-            if not slots.due(float(r.getTimestamp())):
+            if not slots.due(float(r.getTimestamp()), arm.backend.host_clock()):
                 pace.wait()
                 continue
             stopping = arm._stop_requested.is_set()

@@ -22,7 +22,7 @@ from motion.trajectory import PoseGoal, TrajectoryPlanner
 from motion.transforms import make_T, pose_vector_from_T, rot_x
 from motion import ur_rtde_arm
 from motion.ur_rtde_arm import (MAX_SETPOINT_GAP_RAD, SERVO_PERIODS, WATCHDOG_HZ, MotionIncomplete,
-                                ProgramStopped, StreamDiverged, UrRtdeArm, UrRtdeBackend, _Worker, probe_rtde)
+                                ProgramStopped, StreamDiverged, UrRtdeArm, UrRtdeBackend, _Slots, _Worker, probe_rtde)
 from motion.realtime import STREAM_PRIORITY
 from motion.transforms import T_from_pose_vector
 
@@ -192,6 +192,7 @@ class FakeBackend(UrRtdeBackend):
     def receive(self, host, frequency): return FakeReceive(self.ur)
     def control(self, host, frequency, flags): return FakeControl(self.ur)
     def dashboard(self, host): return FakeDashboard(self.ur)
+    def host_clock(self): return self.ur.ticks * 0.002   # host and controller clocks in step (waitPeriod does not sleep)
 
 
 @pytest.fixture
@@ -284,6 +285,28 @@ def test_a_late_period_waits_on_the_plan_without_skipping_or_bursting(fake_spans
     assert gap.max() >= 15                               # the stall is in the stream once ...
     assert np.sum(gap > SERVO_PERIODS + 1) == 1
     assert gap[1:].min() >= SERVO_PERIODS - 1            # ... and no burst after it
+
+
+def test_a_stale_controller_time_after_a_stall_never_sends_two_setpoints_in_one_span():
+    """After a host stall the controller time the host reads can be stale: on it the late setpoint
+    would look on time, and the next reading (fresh) would make the next one due at once, two
+    within one span (the controller keeps only the newest: a skip along the plan, twice the speed
+    for a span). The slots read the controller's time off the host's clock instead, so the late
+    setpoint is seen late and the next waits a span."""
+    span, dt = 0.012, 0.002
+    slots = _Slots(span, dt)
+    assert slots.due(1.000, 5.000)                 # controller 1.000 s at host 5.000 s: offset 4 s
+    slots.sent()
+    assert not slots.due(1.004, 5.004)
+    assert slots.due(1.008, 5.008)                 # half-way between the takes at 1.002 and 1.014
+    slots.sent()
+    # the host away 20 ms; its first reading after it is a stale 1.020 s (really 1.030), in the
+    # window of the next setpoint (1.019-1.026): on it the setpoint would look on time
+    assert slots.due(1.020, 5.030)
+    slots.sent()                                   # late: after its take at 1.026, taken at 1.038
+    for host in (5.032, 5.034, 5.036, 5.038):      # fresh readings: nothing more before that take
+        assert not slots.due(host - 4.0, host)
+    assert slots.due(1.044, 5.044)
 
 
 def test_the_streaming_thread_asks_for_realtime_priority(fake):
