@@ -320,9 +320,9 @@ def test_the_streaming_thread_asks_for_realtime_priority(fake):
     allowed = os.geteuid() == 0 or soft == resource.RLIM_INFINITY or soft >= STREAM_PRIORITY
     assert ur.policies == {os.SCHED_FIFO if allowed else os.SCHED_OTHER}
     ur.policies.clear()
-    arm.realtime_priority = 0
+    arm.realtime_priority = 0                   # the thread keeps the policy of the one that started it
     arm.execute(plan_to([0.4, 0.1, 0.4], q0=arm.q()))
-    assert ur.policies == {os.SCHED_OTHER}
+    assert ur.policies == {os.sched_getscheduler(0)}
 
 
 def test_protective_stop_mid_plan_latches_until_unlocked(fake):
