@@ -17,7 +17,6 @@ import threading
 log = logging.getLogger(__name__)
 
 STREAM_PRIORITY = 80    # ur-rtde's example gives the application's control loop 80
-LOOPBACK_CONTROLLER_PRIORITY = 85   # the loopback controller stands in for a controller with its own CPU
 
 _warned = threading.Event()
 
@@ -35,7 +34,7 @@ def make_current_thread_realtime(priority: int, what: str = "the servoJ streamin
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))   # 0: the calling thread
         return True
-    except (AttributeError, PermissionError, OSError) as err:
+    except (AttributeError, OSError) as err:   # OSError: PermissionError (EPERM) among them
         if not _warned.is_set():
             _warned.set()
             log.warning("%s runs at normal priority (SCHED_FIFO %d refused: %s): a busy host can then delay "

@@ -23,7 +23,7 @@ import time
 import numpy as np
 
 from motion import ArmModel
-from motion.realtime import LOOPBACK_CONTROLLER_PRIORITY, make_current_thread_realtime
+from motion.realtime import make_current_thread_realtime
 from sim.layout import HOME_Q
 from sim.ur_controller.dashboard import DashboardServer
 from sim.ur_controller.fastkin import TcpKinematics
@@ -49,6 +49,7 @@ LOOP_STALL_S = 0.05                         # one 2 ms cycle longer than this is
 PROGRAM_START_DELAY_S = 0.05                # a real controller compiles the script first
 LIFETIME_CHECK_S = 0.25
 MAX_CATCH_UP_S = 0.05                       # behind by more than this: resynchronise the clock
+REALTIME_PRIORITY = 85   # SCHED_FIFO above the host's streaming thread (80): it stands in for a controller with its own CPU
 CATCH_UP_YIELD_S = 5e-5                     # a catching-up tick first sleeps this long (s): see run()
 HISTORY_CYCLES = 1000
 SERVO_QUEUE_MAX = 2000                      # servoJ setpoints buffered (4 s at 500 Hz)
@@ -658,7 +659,7 @@ class Controller:
         """Serve until shutdown; returns the reason. `on_ready()` is called once listening. The
         process's threads run under SCHED_FIFO where allowed: a real controller has its own CPU,
         and this one shares the host's with the cell (and a browser)."""
-        make_current_thread_realtime(LOOPBACK_CONTROLLER_PRIORITY, "the loopback controller")
+        make_current_thread_realtime(REALTIME_PRIORITY, "the loopback controller")
         self.start_servers()
         if on_ready is not None:
             on_ready()
