@@ -10,9 +10,11 @@ priority and the driver says so once, with that fix.
 """
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import threading
+from collections.abc import Iterator
 
 log = logging.getLogger(__name__)
 
@@ -21,9 +23,29 @@ STREAM_PRIORITY = 80    # ur-rtde's example gives the application's control loop
 _warned = threading.Event()
 
 
+@contextlib.contextmanager
+def realtime_section(priority: int, what: str = "the servoJ streaming thread") -> Iterator[bool]:
+    """Run the block with the calling thread under SCHED_FIFO at `priority` (see
+    `make_current_thread_realtime`; yields whether it is), then give the thread back the policy
+    and priority it had. A thread that outlives the section (a CLI's main thread that served the
+    loopback controller in-process) must not stay real-time: every thread and process it starts
+    later would inherit FIFO and preempt the one real-time loop that needs the core."""
+    try:
+        before = (os.sched_getscheduler(0), os.sched_getparam(0))
+    except (AttributeError, OSError):          # no such call on this OS: nothing to promote either
+        before = None
+    promoted = before is not None and make_current_thread_realtime(priority, what)
+    try:
+        yield promoted
+    finally:
+        if promoted:
+            os.sched_setscheduler(0, *before)
+
+
 def make_current_thread_realtime(priority: int, what: str = "the servoJ streaming thread") -> bool:
     """Put the calling thread under SCHED_FIFO at `priority` (1..99; 0: leave it as it is); the
-    threads it starts later inherit it. `what` names the thread in the warning.
+    threads it starts later inherit it. `what` names the thread in the warning. A thread that goes
+    on with other work afterwards takes `realtime_section` instead.
 
     Returns whether it now runs real-time. A refusal (no permission, no such policy on this OS)
     is logged once per process with the fix, and the thread goes on at its normal priority."""

@@ -1,4 +1,6 @@
 """The CLI: every sub-command loads and tells the truth in --help; config errors name the line."""
+import os
+
 import pytest
 
 from cell.cli import COMMANDS, build_parser, main
@@ -33,8 +35,13 @@ def test_config_example_round_trips_and_errors_name_the_line(tmp_path, capsys):
 
 
 def test_sim_controller_takes_its_options_and_refuses_unknown_ones(capsys):
+    policy = os.sched_getscheduler(0), os.sched_getparam(0)
     assert main(["sim-controller", "--idle-timeout", "0.5"]) == 0      # serves, then exits idle
     assert "UR-SIM-CONTROLLER EXIT idle" in capsys.readouterr().out
+    # served in-process, it must leave this thread's scheduling as it was: left under SCHED_FIFO
+    # 85 (as root), every later test's threads and controllers inherited it, and its busy main
+    # thread preempted the servoJ streams of the loopback tests that ran after it
+    assert (os.sched_getscheduler(0), os.sched_getparam(0)) == policy
     with pytest.raises(SystemExit) as info:
         main(["sim-controller", "--idle-timout", "5"])
     assert info.value.code == 2 and "--idle-timout" in capsys.readouterr().err

@@ -23,7 +23,7 @@ import time
 import numpy as np
 
 from motion import ArmModel
-from motion.realtime import make_current_thread_realtime
+from motion.realtime import realtime_section
 from sim.layout import HOME_Q
 from sim.ur_controller.dashboard import DashboardServer
 from sim.ur_controller.fastkin import TcpKinematics
@@ -658,8 +658,12 @@ class Controller:
     def run(self, on_ready=None) -> str:
         """Serve until shutdown; returns the reason. `on_ready()` is called once listening. The
         process's threads run under SCHED_FIFO where allowed: a real controller has its own CPU,
-        and this one shares the host's with the cell (and a browser)."""
-        make_current_thread_realtime(REALTIME_PRIORITY, "the loopback controller")
+        and this one shares the host's with the cell (and a browser). The calling thread gets its
+        own policy back when it returns (`caliper-cell sim-controller` may run in-process)."""
+        with realtime_section(REALTIME_PRIORITY, "the loopback controller"):
+            return self._serve(on_ready)
+
+    def _serve(self, on_ready) -> str:
         self.start_servers()
         if on_ready is not None:
             on_ready()
