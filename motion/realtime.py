@@ -1,10 +1,15 @@
-"""Real-time scheduling for the servoJ streaming thread.
+"""Real-time scheduling for the servoJ streaming thread and the ur-rtde threads it relies on.
 
 A 2 ms servoJ stream must not wait behind a browser or a compiler for a core. ur-rtde's own
 real-time setup (its servoj example: receive 90, control 85, the application's loop 80) promotes
 only the thread that constructs an interface, and only on a real-time kernel
-(/sys/kernel/realtime); our loop is a thread of its own, so it asks for SCHED_FIFO itself, on any
-kernel. Linux grants SCHED_FIFO to root or to a user whose RLIMIT_RTPRIO allows it (`@robot -
+(/sys/kernel/realtime); the interface's receive thread, started in the constructor, inherits it.
+Our loop is a thread of its own, so it asks for SCHED_FIFO itself, on any kernel, and the
+interfaces are constructed on threads promoted above it (`interface_priorities`): ur-rtde's
+command calls busy-wait, without sleeping, for the "ready" state that the interface's receive
+thread reads, so a FIFO loop above a normal receive thread starves the very thread it waits for
+(0.3-0.7 s calls on this 2-core host, long enough for the 2 Hz RTDE watchdog to stop the
+program). Linux grants SCHED_FIFO to root or to a user whose RLIMIT_RTPRIO allows it (`@robot -
 rtprio 99` in /etc/security/limits.conf, then log in again); without it the loop keeps its normal
 priority and the driver says so once, with that fix.
 """
@@ -14,13 +19,35 @@ import contextlib
 import logging
 import os
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from typing import Any, TypeVar
 
 log = logging.getLogger(__name__)
+T = TypeVar("T")
 
 STREAM_PRIORITY = 80    # ur-rtde's example gives the application's control loop 80
+RECEIVE_ABOVE_STREAM = 10   # ... the receive interface's thread 90
+CONTROL_ABOVE_STREAM = 5    # ... and the control interface's (its own receive thread) 85
 
 _warned = threading.Event()
+
+
+def interface_priorities(stream_priority: int) -> tuple[int, int]:
+    """SCHED_FIFO priorities (receive, control) for constructing ur-rtde's interfaces under a
+    stream at `stream_priority`: ur-rtde's example spacing above it, at most 99; (0, 0) when the
+    stream is not real-time."""
+    if stream_priority <= 0:
+        return 0, 0
+    return min(99, stream_priority + RECEIVE_ABOVE_STREAM), min(99, stream_priority + CONTROL_ABOVE_STREAM)
+
+
+def realtime_call(priority: int, what: str, fn: Callable[..., T]) -> Callable[..., T]:
+    """`fn`, called inside `realtime_section(priority, what)`: the threads it starts (a ur-rtde
+    interface's receive thread) inherit the priority."""
+    def call(*args: Any, **kwargs: Any) -> T:
+        with realtime_section(priority, what):
+            return fn(*args, **kwargs)
+    return call
 
 
 @contextlib.contextmanager

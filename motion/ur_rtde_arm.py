@@ -57,7 +57,7 @@ from motion.checks import PlanChecker, check_limits
 from motion.errors import PlanRejected
 from motion.executed import MeasuredMotion
 from motion.kinematics import ArmModel
-from motion.realtime import STREAM_PRIORITY, make_current_thread_realtime
+from motion.realtime import STREAM_PRIORITY, interface_priorities, make_current_thread_realtime, realtime_call
 from motion.trajectory import CONTROL_PERIOD_S, JointLimits, Plan, validate_speed_fraction
 from motion.transforms import T_from_pose_vector, inv_T, pose_vector_from_T
 
@@ -263,7 +263,9 @@ class UrRtdeArm:
     MAX_SETPOINT_GAP_RAD, `recovery_timeout_s` for each wait of `recover()`. `operator(prompt)`
     (returns True when done, False to abort) is asked to do what only a person at the cell may do
     (power on and release the brakes after an emergency stop, reset a safeguard); without it
-    `recover()` raises with the instructions instead.
+    `recover()` raises with the instructions instead. `realtime_priority` is the streaming
+    loop's SCHED_FIFO priority (0: normal priority); the interfaces' receive threads are started
+    above it, as in ur-rtde's real-time example (`motion.realtime`).
     """
 
     def __init__(self, host: str, model: ArmModel, *, series: str = "e-series",
@@ -351,11 +353,11 @@ class UrRtdeArm:
         for attempt in range(1, self.connect_attempts + 1):
             try:
                 self.backend.probe(self.host, self.connect_timeout_s)
-                self._receive = self._call(self.backend.receive, self.host, frequency,
-                                           what="RTDEReceiveInterface()",
+                self._receive = self._call(self._at_receive_priority(self.backend.receive), self.host,
+                                           frequency, what="RTDEReceiveInterface()",
                                            timeout_s=self.connect_timeout_s)
-                self._control = self._call(self.backend.control, self.host, frequency,
-                                           self.rtde_flags, what="RTDEControlInterface()",
+                self._control = self._call(self._at_control_priority(self.backend.control), self.host,
+                                           frequency, self.rtde_flags, what="RTDEControlInterface()",
                                            timeout_s=self.connect_timeout_s)
                 self._after_upload()
                 self._latched = None
@@ -368,6 +370,15 @@ class UrRtdeArm:
                     time.sleep(self.retry_delay_s)
         raise ArmDisconnected(f"could not connect to the UR controller at {self.host} after "
                               f"{self.connect_attempts} attempt(s) ({'; '.join(causes)}); {_CAUSES}")
+
+    def _at_receive_priority(self, fn: Callable[..., Any]) -> Callable[..., Any]:
+        """`fn` (an interface's constructor or reconnect, which starts its receive thread) run so
+        that thread comes out above the streaming loop (`motion.realtime.interface_priorities`)."""
+        return realtime_call(interface_priorities(self.realtime_priority)[0], "ur-rtde's receive thread", fn)
+
+    def _at_control_priority(self, fn: Callable[..., Any]) -> Callable[..., Any]:
+        """As `_at_receive_priority`, for the control interface (its own receive thread)."""
+        return realtime_call(interface_priorities(self.realtime_priority)[1], "ur-rtde's control thread", fn)
 
     def _after_upload(self) -> None:
         """A control script was (re)uploaded: it runs with the installation's default TCP, so set
@@ -424,9 +435,9 @@ class UrRtdeArm:
         for attempt in range(1, self.connect_attempts + 1):
             try:
                 if not self._receive.isConnected():
-                    self._call(self._receive.reconnect, what="receive reconnect")
+                    self._call(self._at_receive_priority(self._receive.reconnect), what="receive reconnect")
                 if not self._control.isConnected():
-                    self._call(self._control.reconnect, what="control reconnect")
+                    self._call(self._at_control_priority(self._control.reconnect), what="control reconnect")
                 if self._connected():
                     self._after_upload()
                     return

@@ -63,6 +63,7 @@ class FakeUR:
         self.gaps = []             # |accepted setpoint - q| when it was accepted
         self.threads = set()       # threads servoJ was called on
         self.policies = set()      # their scheduling policies (os.SCHED_*)
+        self.built_at = []         # (interface, policy, priority) of the thread that constructed it
         self.watchdog = []         # setWatchdog frequencies, in order
         self.kicks = 0
         self.refused = 0
@@ -189,8 +190,14 @@ class FakeBackend(UrRtdeBackend):
         object.__setattr__(self, "ur", ur)
 
     def probe(self, host, timeout_s): pass
-    def receive(self, host, frequency): return FakeReceive(self.ur)
-    def control(self, host, frequency, flags): return FakeControl(self.ur)
+    def receive(self, host, frequency):
+        self.ur.built_at.append(("receive", os.sched_getscheduler(0), os.sched_getparam(0).sched_priority))
+        return FakeReceive(self.ur)
+
+    def control(self, host, frequency, flags):
+        self.ur.built_at.append(("control", os.sched_getscheduler(0), os.sched_getparam(0).sched_priority))
+        return FakeControl(self.ur)
+
     def dashboard(self, host): return FakeDashboard(self.ur)
     def host_clock(self): return self.ur.ticks * 0.002   # host and controller clocks in step (waitPeriod does not sleep)
 
@@ -323,6 +330,25 @@ def test_the_streaming_thread_asks_for_realtime_priority(fake):
     arm.realtime_priority = 0                   # the thread keeps the policy of the one that started it
     arm.execute(plan_to([0.4, 0.1, 0.4], q0=arm.q()))
     assert ur.policies == {os.sched_getscheduler(0)}
+
+
+def test_the_interfaces_receive_threads_are_started_above_the_streaming_loop():
+    """ur-rtde's interfaces start their receive thread in the constructor, at the constructing
+    thread's policy; its commands busy-wait for the state that thread reads. Constructed at normal
+    priority under a FIFO loop, the loop starved them (0.3-0.7 s calls, the 2 Hz watchdog stopped
+    the program), so they are constructed at ur-rtde's example priorities above the loop."""
+    soft = resource.getrlimit(resource.RLIMIT_RTPRIO)[0]
+    if not (os.geteuid() == 0 or soft == resource.RLIM_INFINITY or soft >= 90):
+        pytest.skip("this user may not use SCHED_FIFO 90 (RLIMIT_RTPRIO)")
+    main = os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
+    for priority, built in ((STREAM_PRIORITY, {("receive", os.SCHED_FIFO, 90), ("control", os.SCHED_FIFO, 85)}),
+                            (0, {("receive", *main), ("control", *main)})):
+        ur = FakeUR()
+        arm = UrRtdeArm("192.0.2.10", MODEL, backend=FakeBackend(ur), realtime_priority=priority)
+        arm.connect()
+        arm.close()
+        assert set(ur.built_at) == built
+    assert (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority) == main
 
 
 def test_protective_stop_mid_plan_latches_until_unlocked(fake):
