@@ -18,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import sys
 import threading
 from collections.abc import Callable, Iterator
 from typing import Any, TypeVar
@@ -26,6 +27,11 @@ log = logging.getLogger(__name__)
 T = TypeVar("T")
 
 STREAM_PRIORITY = 80    # ur-rtde's example gives the application's control loop 80
+STREAM_GIL_SWITCH_S = 0.0005
+"""Python's GIL switch interval while a stream runs (s; the default is 5 ms). Every ur-rtde call
+releases the GIL and must take it back, and the loop makes about a dozen a period: behind a
+main thread busy in Python (the next capture's perception in the throughput cycle) each took up
+to 5 ms, and setpoints due every 12 ms went out 16-22 ms apart."""
 RECEIVE_ABOVE_STREAM = 10   # ... the receive interface's thread 90
 CONTROL_ABOVE_STREAM = 5    # ... and the control interface's (its own receive thread) 85
 
@@ -48,6 +54,18 @@ def realtime_call(priority: int, what: str, fn: Callable[..., T]) -> Callable[..
         with realtime_section(priority, what):
             return fn(*args, **kwargs)
     return call
+
+
+@contextlib.contextmanager
+def gil_switch_interval(seconds: float) -> Iterator[None]:
+    """Run the block with Python's GIL switch interval (`sys.setswitchinterval`, process-wide) at
+    `seconds`, or lower if it already is; then restore it."""
+    before = sys.getswitchinterval()
+    sys.setswitchinterval(min(before, seconds))
+    try:
+        yield
+    finally:
+        sys.setswitchinterval(before)
 
 
 @contextlib.contextmanager

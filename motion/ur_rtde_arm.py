@@ -57,7 +57,8 @@ from motion.checks import PlanChecker, check_limits
 from motion.errors import PlanRejected
 from motion.executed import MeasuredMotion
 from motion.kinematics import ArmModel
-from motion.realtime import STREAM_PRIORITY, interface_priorities, make_current_thread_realtime, realtime_call
+from motion.realtime import (STREAM_GIL_SWITCH_S, STREAM_PRIORITY, gil_switch_interval, interface_priorities,
+                             make_current_thread_realtime, realtime_call)
 from motion.trajectory import CONTROL_PERIOD_S, JointLimits, Plan, validate_speed_fraction
 from motion.transforms import T_from_pose_vector, inv_T, pose_vector_from_T
 
@@ -669,31 +670,32 @@ class UrRtdeArm:
         thread = threading.Thread(target=stream.run, name="ur_rtde:stream", daemon=True)
         deadline = time.monotonic() + plan.duration + self.max_pause_s + 5.0
         self._moving = True
-        try:
-            thread.start()
-            while True:
-                thread.join(0.02)
-                if not thread.is_alive():
-                    break
-                now = time.monotonic()
-                if now - stream.heartbeat > self.call_timeout_s:
-                    stream.abort.set()
-                    try:
-                        self._raise_if_unsafe(f"{stream.where} (the streaming loop stalled)")
-                    finally:
+        with gil_switch_interval(STREAM_GIL_SWITCH_S):   # the stream takes the GIL back at once
+            try:
+                thread.start()
+                while True:
+                    thread.join(0.02)
+                    if not thread.is_alive():
+                        break
+                    now = time.monotonic()
+                    if now - stream.heartbeat > self.call_timeout_s:
+                        stream.abort.set()
+                        try:
+                            self._raise_if_unsafe(f"{stream.where} (the streaming loop stalled)")
+                        finally:
+                            self._abandon(stream, thread)
+                        raise ExecutionTimeout(f"servoJ streaming made no progress for {self.call_timeout_s:.3g} s "
+                                               f"{stream.where} (stuck in {stream.in_call or 'no ur-rtde call'}; our "
+                                               "deadline); the controller may be unreachable")
+                    if self._pause_requested.is_set():     # the operator holds it: the plan's rest waits
+                        deadline = max(deadline, now + plan.duration + self.max_pause_s + 5.0)
+                    if now > deadline:
                         self._abandon(stream, thread)
-                    raise ExecutionTimeout(f"servoJ streaming made no progress for {self.call_timeout_s:.3g} s "
-                                           f"{stream.where} (stuck in {stream.in_call or 'no ur-rtde call'}; our "
-                                           "deadline); the controller may be unreachable")
-                if self._pause_requested.is_set():     # the operator holds it: the plan's rest waits
-                    deadline = max(deadline, now + plan.duration + self.max_pause_s + 5.0)
-                if now > deadline:
-                    self._abandon(stream, thread)
-                    raise ExecutionTimeout(f"plan of {plan.duration:.2f} s not finished after "
-                                           f"{deadline - stream.t0:.1f} s {stream.where}")
-        finally:
-            stream.abort.set()
-            self._moving = False
+                        raise ExecutionTimeout(f"plan of {plan.duration:.2f} s not finished after "
+                                               f"{deadline - stream.t0:.1f} s {stream.where}")
+            finally:
+                stream.abort.set()
+                self._moving = False
         if stream.error is not None:
             raise stream.error
         return stream.report

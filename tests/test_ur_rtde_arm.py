@@ -23,7 +23,7 @@ from motion.transforms import make_T, pose_vector_from_T, rot_x
 from motion import ur_rtde_arm
 from motion.ur_rtde_arm import (MAX_SETPOINT_GAP_RAD, SERVO_PERIODS, WATCHDOG_HZ, MotionIncomplete,
                                 ProgramStopped, StreamDiverged, UrRtdeArm, UrRtdeBackend, _Slots, _Worker, probe_rtde)
-from motion.realtime import STREAM_PRIORITY
+from motion.realtime import STREAM_GIL_SWITCH_S, STREAM_PRIORITY
 from motion.transforms import T_from_pose_vector
 
 MODEL = ArmModel.from_name("ur5e", T_flange_tcp=make_T(p=[0.0, 0.0, 0.05]))
@@ -64,6 +64,7 @@ class FakeUR:
         self.threads = set()       # threads servoJ was called on
         self.policies = set()      # their scheduling policies (os.SCHED_*)
         self.built_at = []         # (interface, policy, priority) of the thread that constructed it
+        self.switch_intervals = set()   # Python's GIL switch interval (s) at each servoJ
         self.watchdog = []         # setWatchdog frequencies, in order
         self.kicks = 0
         self.refused = 0
@@ -132,6 +133,7 @@ class FakeControl:
             return False
         ur.threads.add(threading.get_ident())
         ur.policies.add(os.sched_getscheduler(0))
+        ur.switch_intervals.add(sys.getswitchinterval())
         ur.servo_times.append(t)
         ur.servo_ticks.append(ur.ticks)
         ur.gaps.append(float(np.abs(np.array(q) - ur.q).max()))
@@ -330,6 +332,16 @@ def test_the_streaming_thread_asks_for_realtime_priority(fake):
     arm.realtime_priority = 0                   # the thread keeps the policy of the one that started it
     arm.execute(plan_to([0.4, 0.1, 0.4], q0=arm.q()))
     assert ur.policies == {os.sched_getscheduler(0)}
+
+
+def test_a_stream_runs_with_a_short_gil_switch_interval_and_restores_it(fake):
+    """Each ur-rtde call releases the GIL; behind a thread busy in Python the loop waited up to
+    the default 5 ms switch interval to take it back, after each of its calls."""
+    arm, ur = fake
+    before = sys.getswitchinterval()
+    arm.execute(plan_to([0.4, 0.1, 0.3]))
+    assert ur.switch_intervals == {min(before, STREAM_GIL_SWITCH_S)}
+    assert sys.getswitchinterval() == before
 
 
 def test_the_interfaces_receive_threads_are_started_above_the_streaming_loop():
