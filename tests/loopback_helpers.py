@@ -9,17 +9,20 @@ timeouts:
   the line endings, for tests of the protocol itself.
 - `hang_guard(seconds)`: faulthandler's C-level timer (needs no GIL, so it fires even when a
   client call blocks in C): a test still running after `seconds` s dumps every thread's
-  traceback and exits the process instead of hanging the session.
+  traceback to HANG_DUMP and exits the process instead of hanging the session.
 """
 from __future__ import annotations
 
 import faulthandler
+import os
 import socket
+import tempfile
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 
 DASHBOARD_PORT = 29999
 CONNECT_TIMEOUT_S = 5.0            # connect and per-read timeout of a dashboard socket, s
+HANG_DUMP = os.path.join(tempfile.gettempdir(), "caliper-hang-guard.txt")   # hang_guard's tracebacks
 
 
 def dashboard_lines(host: str, *commands: str) -> list[str]:
@@ -46,14 +49,22 @@ def dashboard_one(host: str, command: str) -> str:
 
 @contextmanager
 def hang_guard(seconds: float) -> Iterator[None]:
-    """Dump all tracebacks and exit the process if the body is still running after `seconds` s."""
+    """Dump all tracebacks and exit the process if the body is still running after `seconds` s.
+    The dump goes to HANG_DUMP (pytest's capture owns stderr's descriptor, and the exit skips the
+    report that would show it; .ci/run prints the file when the suite fails)."""
     if not seconds > 0:
         raise ValueError(f"hang_guard needs a positive timeout in seconds, got {seconds!r}")
-    faulthandler.dump_traceback_later(seconds, exit=True)
+    dump = open(HANG_DUMP, "w")
+    dump.write(f"hang_guard: {os.environ.get('PYTEST_CURRENT_TEST', '?')} still running after {seconds:g} s\n")
+    dump.flush()
+    faulthandler.dump_traceback_later(seconds, exit=True, file=dump)
     try:
         yield
     finally:
         faulthandler.cancel_dump_traceback_later()
+        dump.close()
+        with suppress(FileNotFoundError):
+            os.unlink(HANG_DUMP)
 
 
 @contextmanager

@@ -160,9 +160,12 @@ def test_cell_cycle_through_rtde_matches_simarm(recognizer, through_simarm, tmp_
             sel = (ts >= t0) & (ts <= t1)
             # the window spans the whole plan in controller time (each setpoint takes one 2 ms
             # tick); the count of recorded packages may be much lower: a controller that fell
-            # behind catches up without publishing every tick (rtde_server's "do not burst"; 75 %
-            # of the ticks were published once at load average 8 on 2 cores), so it is host load
-            assert t1 - t0 >= plan.duration - plan.dt and sel.sum() >= 0.5 * len(plan)
+            # behind catches up without publishing every tick (rtde_server's "do not burst"), and
+            # since it keeps real time while servoJ streams (pace_action) it catches up more often:
+            # 36 % of the ticks were published in one run on 2 cores, 75 % at load average 8 when
+            # it let its clock slip instead. It is host load; at least one package per servoJ span
+            # is asked for, enough for the path check below
+            assert t1 - t0 >= plan.duration - plan.dt and sel.sum() >= len(plan) / arm.servo_periods
             deviations.append(joint_path_deviation(q[sel], plan.q))
             stretches.append((t1 - t0) / plan.duration)
             t_plan = np.arange(len(plan)) * plan.dt

@@ -72,13 +72,14 @@ def test_servo_runs_a_setpoint_again_for_its_time_when_none_newer_came():
     np.testing.assert_allclose(later[3:7, 0], 0.004 + 0.001 * np.arange(1, 5), atol=1e-12)
 
 
-def test_the_controller_loop_resyncs_rather_than_bursting_while_servoj_streams():
+def test_the_controller_loop_keeps_real_time_and_resyncs_only_after_a_long_stall():
+    """The client's servoJ slots assume the controller's clock keeps real time (a real one does):
+    a few late ticks are caught up, also while servoJ streams; only a stall beyond
+    MAX_CATCH_UP_S drops ticks."""
     from sim.ur_controller.controller import MAX_CATCH_UP_S, pace_action
-    assert pace_action(0.001, True) == pace_action(0.001, False) == "sleep"
-    assert pace_action(-0.001, True) == pace_action(-0.001, False) == "catch up"    # within a tick
-    assert pace_action(-3 * DT, False) == "catch up"      # a moveJ catches up to real time ...
-    assert pace_action(-3 * DT, True) == "resync"         # ... a servoJ stream's clock slips instead
-    assert pace_action(-MAX_CATCH_UP_S - DT, False) == "resync"
+    assert pace_action(0.001) == "sleep"
+    assert pace_action(-0.001) == pace_action(-3 * DT) == "catch up"
+    assert pace_action(-MAX_CATCH_UP_S - DT) == "resync"
 
 
 def test_speed_ramps_and_expires_and_stop_decelerates():

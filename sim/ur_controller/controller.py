@@ -28,7 +28,7 @@ from sim.layout import HOME_Q
 from sim.ur_controller.dashboard import DashboardServer
 from sim.ur_controller.fastkin import TcpKinematics
 from sim.ur_controller.interpreter import ControlScript, ScriptFault, is_rtde_control_script, register_offsets
-from sim.ur_controller.motions import Hold, Motion, MotionFault, Servo, Stop
+from sim.ur_controller.motions import Hold, Motion, MotionFault, Stop
 from sim.ur_controller.net import require_loopback
 from sim.ur_controller.rtde_server import RtdeServer
 from sim.ur_controller.script_server import ScriptServer
@@ -56,17 +56,18 @@ SERVO_QUEUE_MAX = 2000                      # servoJ setpoints buffered (4 s at 
 GRAVITY = np.array([0.0, 0.0, 9.81])
 
 
-def pace_action(delay_s: float, servoing: bool) -> str:
+def pace_action(delay_s: float) -> str:
     """What the 500 Hz loop does before its next tick, due in delay_s (s; negative: late):
-    "sleep" until it; "catch up" (run it now; a tick or more behind, up to MAX_CATCH_UP_S);
-    "resync" (restart the clock from now, the lost ticks dropped) when further behind, and while
-    servoJ streams (`servoing`) as soon as a whole tick is lost: the client paces its setpoints
-    on this clock (ur-rtde's timestamp), and ticks run back to back would pass the takes of
-    setpoints it could not yet see due; a real controller never runs late, so here its clock
-    slips instead of bursting."""
+    "sleep" until it; "catch up" (run it now, up to MAX_CATCH_UP_S behind); "resync" (restart
+    the clock from now, the lost ticks dropped) when further behind. A real controller never runs
+    late, and its clock keeps real time: the client times its servoJ setpoints on the host's clock
+    offset by the freshest package's timestamp (`motion.ur_rtde_arm._Slots`), so a clock that
+    slipped at each late tick (as this loop's did while servoJ streamed, before the client's slots
+    moved to the host clock) ran the client's setpoints early by the accumulated slip: two in one
+    servoJ span, the first never taken, a skip along the plan."""
     if delay_s > 0:
         return "sleep"
-    if delay_s < -MAX_CATCH_UP_S or (servoing and delay_s < -DT):
+    if delay_s < -MAX_CATCH_UP_S:
         return "resync"
     return "catch up"
 
@@ -687,7 +688,7 @@ class Controller:
                     self._check_lifetime(now)
                 t_next += DT
                 delay = t_next - time.monotonic()
-                action = pace_action(delay, isinstance(self.motion, Servo))
+                action = pace_action(delay)
                 if action == "sleep":
                     time.sleep(delay)
                 elif action == "resync":
