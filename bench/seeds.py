@@ -38,6 +38,11 @@ THROUGHPUT_DEPLOY: scene seeds for issue 16's acceptance (the throughput cycle a
 stop-and-go one, `bench/bench_cell.py --seeds report`: paper part set (S mod 3) + 1 settled with
 seed S, as `caliper-cell sim --seed S`), fixed 2026-12-20 before any run on them. The re-check's
 threshold (cell/recheck.py) and the cycle's shape were chosen on TUNE_DEPLOY scenes only.
+Round 1 (9000-9019) is spent: its scenes were looked at in round 1, and 8 of them were run again
+through rtde after driver changes (bench/reports/throughput_round2b.txt). Round 2 (9100-9119) was
+fixed here on 2026-12-20, before any run on it, after the driver changes of that evening (the
+ur-rtde threads' priorities, the GIL switch interval, the loopback clock), which were chosen and
+checked on TUNE_DEPLOY scenes 1000-1007 only.
 """
 from __future__ import annotations
 
@@ -53,4 +58,5 @@ TEACH_DEPLOY_SEEDS: tuple[int, ...] = tuple(range(8200, 8210))
 SPENT_TEACH_DEPLOY_SEEDS: tuple[int, ...] = tuple(range(8000, 8010))
 ONBOARD_LIVE_DEPLOY_SEEDS: tuple[int, ...] = tuple(range(8300, 8310))
 SPENT_ONBOARD_LIVE_DEPLOY_SEEDS: tuple[int, ...] = tuple(range(8100, 8110))
-THROUGHPUT_DEPLOY_SEEDS: tuple[int, ...] = tuple(range(9000, 9020))
+THROUGHPUT_DEPLOY_SEEDS: tuple[int, ...] = tuple(range(9100, 9120))
+SPENT_THROUGHPUT_DEPLOY_SEEDS: tuple[int, ...] = tuple(range(9000, 9020))
