@@ -29,9 +29,10 @@ T = TypeVar("T")
 STREAM_PRIORITY = 80    # ur-rtde's example gives the application's control loop 80
 STREAM_GIL_SWITCH_S = 0.0005
 """Python's GIL switch interval while a stream runs (s; the default is 5 ms). Every ur-rtde call
-releases the GIL and must take it back, and the loop makes about a dozen a period: behind a
-main thread busy in Python (the next capture's perception in the throughput cycle) each took up
-to 5 ms, and setpoints due every 12 ms went out 16-22 ms apart."""
+releases the GIL and must take it back, and the loop makes about a dozen a period: behind
+another thread busy in Python (the console's link pickling a capture, a user's own thread) each
+could wait up to the switch interval. Measured once each way (bench/reports/throughput.md, round
+3): 104 setpoint intervals over 16 ms (12 ms spans) before, 14 after, a difference partly noise."""
 RECEIVE_ABOVE_STREAM = 10   # ... the receive interface's thread 90
 CONTROL_ABOVE_STREAM = 5    # ... and the control interface's (its own receive thread) 85
 

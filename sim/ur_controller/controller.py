@@ -49,7 +49,7 @@ LOOP_STALL_S = 0.05                         # one 2 ms cycle longer than this is
 PROGRAM_START_DELAY_S = 0.05                # a real controller compiles the script first
 LIFETIME_CHECK_S = 0.25
 MAX_CATCH_UP_S = 0.05                       # behind by more than this: resynchronise the clock
-REALTIME_PRIORITY = 85   # SCHED_FIFO above the host's streaming thread (80): it stands in for a controller with its own CPU
+REALTIME_PRIORITY = 85   # SCHED_FIFO above the host's stream (80), as a controller with its own CPU
 CATCH_UP_YIELD_S = 5e-5                     # a catching-up tick first sleeps this long (s): see run()
 HISTORY_CYCLES = 1000
 SERVO_QUEUE_MAX = 2000                      # servoJ setpoints buffered (4 s at 500 Hz)
@@ -64,7 +64,10 @@ def pace_action(delay_s: float) -> str:
     offset by the freshest package's timestamp (`motion.ur_rtde_arm._Slots`), so a clock that
     slipped at each late tick (as this loop's did while servoJ streamed, before the client's slots
     moved to the host clock) ran the client's setpoints early by the accumulated slip: two in one
-    servoJ span, the first never taken, a skip along the plan."""
+    servoJ span, the first never taken, a skip along the plan. The cost of catching up: a tick
+    caught up replays the last setpoint when the host, starved with this process, sent none
+    meanwhile, so the arm brakes and re-accelerates (the acceleration violations through rtde of
+    bench/reports/throughput.md's round 3)."""
     if delay_s > 0:
         return "sleep"
     if delay_s < -MAX_CATCH_UP_S:
