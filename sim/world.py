@@ -220,6 +220,8 @@ class SimWorld:
             self.arm_qpos_adr = np.array([m.jnt_qposadr[m.joint(f"joint{i + 1}").id] for i in range(6)])
             self.arm_dof_adr = np.array([m.jnt_dofadr[m.joint(f"joint{i + 1}").id] for i in range(6)])
             self.arm_act_ids = np.array([m.actuator(n).id for n in self.arm_mjcf.actuator_names])
+            self._arm_block = np.ix_(self.arm_dof_adr, self.arm_dof_adr)   # the arm's rows of M
+            self._mass_matrix = np.zeros((m.nv, m.nv))                    # filled each control cycle
         self.part_body_ids = np.array([m.body(f"part{k}").id for k in range(len(spec.parts))], dtype=int)
         self.part_geom_ids = np.array([m.geom(f"part{k}_geom").id for k in range(len(spec.parts))], dtype=int)
         self.part_qpos_adr = np.array([m.jnt_qposadr[m.body_jntadr[b]] for b in self.part_body_ids], dtype=int)
@@ -250,10 +252,9 @@ class SimWorld:
         ff = np.zeros(6)
         if qdd_ref is not None:
             dofs = self.arm_dof_adr
-            M = np.zeros((self.model.nv, self.model.nv))
-            mujoco.mj_fullM(self.model, self.data, M)
+            mujoco.mj_fullM(self.model, self.data, self._mass_matrix)
             coriolis = self.data.qfrc_bias[dofs] - self.data.qfrc_gravcomp[dofs]
-            ff = (M[np.ix_(dofs, dofs)] @ np.asarray(qdd_ref, dtype=float) + coriolis
+            ff = (self._mass_matrix[self._arm_block] @ np.asarray(qdd_ref, dtype=float) + coriolis
                   + self.model.dof_damping[dofs] * np.asarray(qd_ref, dtype=float))
         self.data.qfrc_applied[self.arm_dof_adr] = ff
 

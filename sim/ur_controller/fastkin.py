@@ -9,18 +9,31 @@ import pinocchio as pin
 
 
 def rotvec(R: np.ndarray) -> tuple[float, float, float]:
-    """Axis-angle vector (rad) of a rotation matrix, as UR pose vectors carry it."""
+    """Axis-angle vector (rad) of a rotation matrix, as UR pose vectors carry it (the same vector
+    scipy's `Rotation.as_rotvec` gives, in plain arithmetic: it runs twice per 2 ms cycle, and a
+    tool pointing down is a half turn, where scipy's checks cost 0.1 ms a call)."""
     c = max(-1.0, min(1.0, (R[0, 0] + R[1, 1] + R[2, 2] - 1.0) * 0.5))
-    angle = math.acos(c)
     w = (R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1])
+    s2 = math.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])     # 2 sin(angle)
+    angle = math.atan2(0.5 * s2, c)
     if angle < 1e-7:
         return (0.5 * w[0], 0.5 * w[1], 0.5 * w[2])
-    if math.pi - angle < 1e-4:                  # near a half turn: the antisymmetric part vanishes
-        from scipy.spatial.transform import Rotation
-
-        return tuple(Rotation.from_matrix(R).as_rotvec().tolist())
-    k = angle / (2.0 * math.sin(angle))
-    return (k * w[0], k * w[1], k * w[2])
+    if c > -0.5:                                # angle below 120 deg: the antisymmetric part is exact
+        k = angle / s2
+        return (k * w[0], k * w[1], k * w[2])
+    # towards a half turn the antisymmetric part vanishes: the axis from R + R^T = 2 n n^T (1 - c)
+    # + 2 c I, its largest component first, its sign that of the antisymmetric part (positive at
+    # exactly a half turn, where both signs are the same rotation)
+    i = max(range(3), key=lambda j: R[j, j])
+    n = [0.0, 0.0, 0.0]
+    n[i] = math.sqrt(max(0.0, (R[i, i] - c) / (1.0 - c)))
+    for j in range(3):
+        if j != i:
+            n[j] = (R[i, j] + R[j, i]) / (2.0 * (1.0 - c) * n[i])
+    norm = math.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
+    sign = -1.0 if n[0] * w[0] + n[1] * w[1] + n[2] * w[2] < 0.0 else 1.0
+    k = sign * angle / norm
+    return (k * n[0], k * n[1], k * n[2])
 
 
 class TcpKinematics:
