@@ -26,6 +26,7 @@ from motion.transforms import T_from_pose_vector  # noqa: E402
 from sim.factory_calibration import sim_robot_serial  # noqa: E402
 from sim.layout import HOME_Q  # noqa: E402
 from sim.ur_controller import launch, require_loopback, NotLoopback  # noqa: E402
+from sim.ur_controller.loop_timing import LoopTiming  # noqa: E402
 import loopback_helpers as loopback  # noqa: E402
 
 HOST = "127.0.0.1"
@@ -389,6 +390,9 @@ def test_controller_exits_when_idle_and_when_its_parent_dies(controller):
         assert any("idle" in line for line in idle.stdout_lines)
     finally:
         idle.stop()
+    timing = idle.timing()                                   # its loop's punctuality, printed as it exited
+    assert timing is not None and timing["period_s"] == 0.002
+    assert timing["cycles"] >= 400 and 0 <= timing["very_late"] <= timing["late"] <= timing["cycles"]
     # a parent that launches the controller and dies without stopping it
     code = ("import sys, os; sys.path.insert(0, %r); from sim.ur_controller import launch; "
             "p = launch(idle_timeout_s=600); print(p.pid, p.log_path, flush=True); os._exit(0)"
@@ -397,6 +401,15 @@ def test_controller_exits_when_idle_and_when_its_parent_dies(controller):
     pid, log_path = out.stdout.split()[-2:]
     assert wait_for(lambda: not _pid_alive(int(pid)), 10.0), "the orphaned controller is still running"
     os.unlink(log_path)
+
+
+def test_loop_timing_counts_late_and_very_late_cycles():
+    timing = LoopTiming(0.002)
+    for lateness in (-0.001, 0.0, 0.0019, 0.0021, 0.0059, 0.0061, 0.012):
+        timing.record(lateness)
+    assert (timing.cycles, timing.late, timing.very_late) == (7, 4, 2)
+    assert timing.worst_s == 0.012
+    assert "4 of 7 control cycles" in timing.describe() and "12.0 ms" in timing.describe()
 
 
 def _pid_alive(pid: int) -> bool:

@@ -227,8 +227,10 @@ def test_servo_gap_is_recorded_on_the_controller(controller):
         q0 = np.array(r.getActualQ())
         assert dashboard("sim servo gap reset") == "Servo gap reset"
         assert all(servo_hold(c, q0 + np.array([0, 0, 0, 0, 0, 0.004]), 5))
+        # the controller's RTDE thread reads the last package after servoJ returned: wait for it
+        assert wait_for(lambda: int(dashboard("sim servo gap").split()[1]) >= 5, 1.0)
         gap, count = dashboard("sim servo gap").split()
-        assert int(count) >= 5 and 0.003 < float(gap) < 0.0045
+        assert int(count) == 5 and 0.003 < float(gap) < 0.0045
         assert c.servoStop(2.0)
 
 

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import signal
 import sys
@@ -55,7 +56,8 @@ def main(argv: list[str] | None = None) -> int:
 
 def serve(args: argparse.Namespace) -> int:
     """Run the controller until its parent exits, the idle timeout, SIGTERM/SIGINT or a dashboard
-    `shutdown`. Prints one line `UR-SIM-CONTROLLER READY <host>` on stdout once it listens."""
+    `shutdown`. Prints one line `UR-SIM-CONTROLLER READY <host>` on stdout once it listens, and
+`UR-SIM-CONTROLLER TIMING <json>` (sim.ur_controller.loop_timing) as it exits."""
     logging.basicConfig(level=[logging.WARNING, logging.INFO, logging.DEBUG][min(args.verbose, 2)],
                         format="%(asctime)s ur_controller %(levelname)s %(message)s", stream=sys.stderr)
     from motion.transforms import T_from_pose_vector
@@ -91,6 +93,7 @@ def serve(args: argparse.Namespace) -> int:
     finally:
         for sig, handler in previous.items():        # `caliper-cell sim-controller` runs in-process
             signal.signal(sig, handler)
+    print(f"UR-SIM-CONTROLLER TIMING {json.dumps(ctrl.timing.to_dict())}", flush=True)
     print(f"UR-SIM-CONTROLLER EXIT {reason}", flush=True)
     return 0
 

@@ -28,6 +28,7 @@ from sim.layout import HOME_Q
 from sim.ur_controller.dashboard import DashboardServer
 from sim.ur_controller.fastkin import TcpKinematics
 from sim.ur_controller.interpreter import ControlScript, ScriptFault, is_rtde_control_script, register_offsets
+from sim.ur_controller.loop_timing import LoopTiming
 from sim.ur_controller.motions import Hold, Motion, MotionFault, Stop
 from sim.ur_controller.net import require_loopback
 from sim.ur_controller.rtde_server import RtdeServer
@@ -151,7 +152,7 @@ class Controller:
         self._prev_qd = np.zeros(6)
         self._prev_elbow = np.zeros(3)
         self.snapshot = Snapshot()
-        self.overruns = 0
+        self.timing = LoopTiming(DT)           # how punctually the 2 ms loop ran (loop_timing)
         self._shutdown = threading.Event()
         self.shutdown_reason = ""
         self._last_activity = time.monotonic()
@@ -676,6 +677,7 @@ class Controller:
         try:
             while not self._shutdown.is_set():
                 started = time.monotonic()
+                self.timing.record(started - t_next)
                 with self.lock:
                     self._tick()
                 snap = self.snapshot
@@ -695,7 +697,7 @@ class Controller:
                 if action == "sleep":
                     time.sleep(delay)
                 elif action == "resync":
-                    self.overruns += 1
+                    self.timing.resyncs += 1
                     t_next = time.monotonic()
                 else:
                     # catching up after a stall of this process: let the RTDE threads queue the
@@ -707,6 +709,7 @@ class Controller:
             self._announce_program_end()
             self.stop_servers()
             self.world.close()
+            log.info("control loop timing: %s", self.timing.describe())
         return self.shutdown_reason
 
     def _announce_program_end(self, cycles: int = 10) -> None:

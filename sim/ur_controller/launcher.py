@@ -1,6 +1,7 @@
 """Start and stop the simulated controller as a child process (for tests, the CLI and dry runs)."""
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -10,6 +11,7 @@ import threading
 import time
 
 READY_PREFIX = "UR-SIM-CONTROLLER READY"
+TIMING_PREFIX = "UR-SIM-CONTROLLER TIMING "
 
 
 class ControllerStartError(RuntimeError):
@@ -24,7 +26,8 @@ class ControllerProcess:
         self.proc, self.log_path, self.host = proc, log_path, host
         self.stdout_lines: list[str] = []
         self._ready = threading.Event()
-        threading.Thread(target=self._drain, daemon=True).start()
+        self._drainer = threading.Thread(target=self._drain, daemon=True)
+        self._drainer.start()
 
     def _drain(self) -> None:
         for line in self.proc.stdout:
@@ -45,6 +48,14 @@ class ControllerProcess:
                 return f.read()
         except OSError:
             return ""
+
+    def timing(self) -> dict | None:
+        """The controller's loop timing (`sim.ur_controller.loop_timing.LoopTiming.to_dict()`),
+        once it has exited in order (`stop()`); None before, or when it was killed."""
+        for line in reversed(self.stdout_lines):
+            if line.startswith(TIMING_PREFIX):
+                return json.loads(line[len(TIMING_PREFIX):])
+        return None
 
     def wait_ready(self, timeout_s: float) -> None:
         deadline = time.monotonic() + timeout_s
@@ -77,6 +88,7 @@ class ControllerProcess:
                 self.proc.wait(timeout=timeout_s)
             except subprocess.TimeoutExpired:
                 self.kill()
+        self._drainer.join(timeout=1.0)            # its last lines (the loop's timing) read first
         if self.proc.stdout is not None:
             self.proc.stdout.close()
         try:
