@@ -42,6 +42,7 @@ from sim.d455 import d455_intrinsics
 from sim.scenes import PAPER_SCENES
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from host_cpu import CpuTimes, cpu_shares  # noqa: E402
 from seeds import THROUGHPUT_DEPLOY_SEEDS, TUNE_DEPLOY_SEEDS  # noqa: E402
 
 SPEEDS = (0.5, 1.0)
@@ -71,8 +72,10 @@ class Row:
     part_times_s: list = field(default_factory=list)
     state_s: dict = field(default_factory=dict)
     scenes: list = field(default_factory=list)     # per scene: seed, run time (s), parts pointed at, wall (s)
+    host_cpu: dict | None = None                   # the host's CPU shares over the row (host_cpu.cpu_shares)
+    controller_timing: dict | None = None          # through rtde: the loopback loop's punctuality
 
-    def add(self, summary: dict, cycles: list[dict], wall_s: float, seed: int) -> None:
+    def add(self, summary: dict, cycles: list[dict], wall_s: float, seed: int, host_cpu: dict | None) -> None:
         for key in ("parts_total", "identified", "wrong", "not_sure", "missed", "limit_violations"):
             setattr(self, key, getattr(self, key) + (summary[key] or 0))
         self.faults += len(summary["faults"])
@@ -82,7 +85,8 @@ class Row:
         for kind, n in summary["limit_violations_by_kind"].items():
             self.violations_by_kind[kind] = self.violations_by_kind.get(kind, 0) + n
         self.scenes.append({"seed": seed, "run_time_s": summary["run_time_s"], "pointed": summary["pointed"],
-                            "identified": summary["identified"], "wall_s": wall_s})
+                            "identified": summary["identified"], "wall_s": wall_s,
+                            "limit_violations": summary["limit_violations"], "host_cpu": host_cpu})
         self.wall_s += wall_s
         self.errors_mm += summary["_pointing_errors_mm"]
         self.part_times_s += [c["cycle_time_s"] for c in cycles if c["outcome"] in POINTED]
@@ -117,7 +121,7 @@ class Row:
             "cycle_s_median": float(np.median(self.part_times_s)) if self.part_times_s else None,
             "run_time_s": self.run_time_s, "wall_s": self.wall_s, "rtf": self.run_time_s / self.wall_s,
             "state_share": {k: v / total for k, v in sorted(self.state_s.items(), key=lambda kv: -kv[1])},
-            "scenes": self.scenes,
+            "scenes": self.scenes, "host_cpu": self.host_cpu, "controller_timing": self.controller_timing,
         }
 
 
@@ -196,6 +200,22 @@ def shares(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def host(rows: list[dict]) -> str:
+    """The host's CPU over each row (busy, idle, stolen by the hypervisor) and, through rtde, how
+    punctually the loopback controller's 2 ms loop ran: a real controller is never late."""
+    lines = ["| cycle | arm | speed | host busy | idle | steal | scenes' steal min-max | controller cycles "
+             "late > 2 ms | > 6 ms | latest ms | violations |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        cpu, t = r["host_cpu"] or {}, r["controller_timing"]
+        steals = [x["host_cpu"]["steal"] for x in r["scenes"] if x["host_cpu"]]
+        pct = (lambda k: f"{100 * cpu[k]:.0f} %" if k in cpu else "n/a")
+        loop = (f"{t['late']} of {t['cycles']} | {t['very_late']} | {1e3 * t['worst_s']:.0f}" if t else "- | - | -")
+        span = f"{100 * min(steals):.0f}-{100 * max(steals):.0f} %" if steals else "n/a"
+        lines.append(f"| {r['mode']} | {r['arm']} | {r['speed']:.2f} | {pct('busy')} | {pct('idle')} | "
+                     f"{pct('steal')} | {span} | {loop} | {r['limit_violations']} |")
+    return "\n".join(lines)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", choices=("tune", "report"), default="tune",
@@ -228,17 +248,21 @@ def main() -> None:
         cfg = replace(base, speed_fraction=speed, cycle_mode=mode)
         row = Row(mode, speed, arm="UrRtdeArm" if rtde else "SimArm")
         controller = None
+        cpu_row = CpuTimes.read()
         if rtde:
             from cell.rtde_cell import launch_cell_controller
 
             controller = launch_cell_controller(cfg, host=rtde)
         try:
             for classes, seed in scene_jobs:
+                cpu_scene = CpuTimes.read()
                 summary, cycles, wall, _ = run_one(cfg, classes, seed, recognizer, T_flange_cam, work, rtde=rtde)
-                row.add(summary, cycles, wall, seed)
+                row.add(summary, cycles, wall, seed, cpu_shares(cpu_scene, CpuTimes.read()))
         finally:
             if controller is not None:
                 controller.stop()
+                row.controller_timing = controller.timing()
+        row.host_cpu = cpu_shares(cpu_row, CpuTimes.read())
         rows.append(row.to_dict())
         r = rows[-1]
         print(f"{mode:<11} {row.arm:<9} speed {speed:.2f}: {r['s_per_part']:.2f} s/part, {r['parts_per_hour']:.0f} "
@@ -254,6 +278,10 @@ def main() -> None:
     print("limit violations of the executed motion, by kind:")
     for r in rows:
         print(f"  {r['mode']} {r['arm']} speed {r['speed']:.2f}: {r['limit_violations_by_kind']}")
+    print()
+    print("the host's CPU over each row (steal: time the hypervisor gave this VM's CPUs to others) and the "
+          "loopback controller's punctuality:")
+    print(host(rows))
     print()
     print("each state's share of the run's time (motion simulated, computing wall less renders plus the D455's latency):")
     print(shares(rows))

@@ -44,6 +44,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_rtde import _Timed  # noqa: E402  (the servoJ timer of the driver's own bench)
+from host_cpu import CpuTimes, cpu_shares  # noqa: E402
 
 CONDITIONS = ("no console", "console + browser", "console + browser + stalled client")
 DIAGNOSTIC = ("console without a page",     # --conditions: the console attached, started over HTTP, no page open
@@ -213,15 +214,21 @@ def jitter(runs: int, warmup: int, lines: list[str], browser_as_root: bool = Fal
            conditions: tuple[str, ...] = CONDITIONS) -> dict:
     """`warmup` rounds not counted, then `runs` rounds of the conditions, alternating; each run's
     line is appended to `lines`. Returns per condition the period errors of each counted run
-    ("errors", ms) and its console figures ("figures")."""
+    ("errors", ms) and its console figures ("figures", with the share of the host's CPU time the
+    hypervisor stole during the run); "controller_timing": the loopback loop's punctuality over
+    all runs (sim.ur_controller.loop_timing)."""
     from cell.config import CellConfig
     from cell.rtde_cell import launch_cell_controller
 
     rows: dict = {c: {"errors": [], "figures": []} for c in conditions}
-    with tempfile.TemporaryDirectory() as tmp, launch_cell_controller(CellConfig()):
+    with tempfile.TemporaryDirectory() as tmp, launch_cell_controller(CellConfig()) as controller:
         for k in range(warmup + runs):
             for condition in conditions:
+                cpu = CpuTimes.read()
                 err, figures = one_run(condition, Path(tmp), browser_as_root)
+                shares = cpu_shares(cpu, CpuTimes.read())
+                if shares is not None:
+                    figures["host_steal_pct"] = 100.0 * shares["steal"]
                 label = f"warm-up {k + 1}/{warmup}" if k < warmup else f"run {k - warmup + 1}/{runs}"
                 stats = dict(_stats(err), **figures)
                 lines.append(f"{label} {condition}: " + ", ".join(f"{key} {v:.3f}" for key, v in stats.items()))
@@ -229,6 +236,7 @@ def jitter(runs: int, warmup: int, lines: list[str], browser_as_root: bool = Fal
                 if k >= warmup:
                     rows[condition]["errors"].append(err)
                     rows[condition]["figures"].append(figures)
+    rows["controller_timing"] = controller.timing()
     return rows
 
 
@@ -269,7 +277,10 @@ def rounds_for(runs: int, lo: float, hi: float, target: float = TARGET) -> int:
 
 
 def report(rows: dict, runs: int, warmup: int, load: tuple[float, float], browser_as_root: bool = False) -> str:
-    conditions = tuple(rows)
+    from sim.ur_controller.loop_timing import LoopTiming
+
+    timing = rows.get("controller_timing")
+    conditions = tuple(c for c in rows if c != "controller_timing")
     pooled = {c: _stats(np.concatenate(rows[c]["errors"])) for c in conditions}
     lines = [f"servoJ period error over one cycle of `sim --through-rtde --parts {','.join(PARTS)}` at 500 Hz: "
              f"{runs} rounds of the {len(conditions)} conditions, alternating, after {warmup} warm-up round(s) "
@@ -277,7 +288,9 @@ def report(rows: dict, runs: int, warmup: int, load: tuple[float, float], browse
              f"periods pooled over a condition's runs; load average {load[0]:.1f} at the start, {load[1]:.1f} at "
              f"the end, on {os.cpu_count()} CPUs; the browser "
              + ("as root's (its compositor and IO threads at nice -8)" if browser_as_root
-                else "as a user's (it cannot raise its threads' priority)"), "",
+                else "as a user's (it cannot raise its threads' priority)"),
+             "", "The loopback controller over all runs, warm-up included: "
+             + (LoopTiming(**timing).describe() if timing else "no timing (it did not exit in order)") + ".", "",
              "| metric | " + " | ".join(conditions) + " |", "|---|" + "---:|" * len(conditions)]
     for key, label in (("p50", "period error p50 (ms)"), ("p99", "period error p99 (ms)"),
                        ("max", "period error max (ms)"), ("std", "period error std (ms)"), ("n", "periods")):
@@ -304,7 +317,8 @@ def report(rows: dict, runs: int, warmup: int, load: tuple[float, float], browse
                        ("hook_max_us", "console's observers on the runner's thread max (us)"),
                        ("hook_cpu_p99_us", "... their CPU time on that thread p99 (us)"),
                        ("console_cpu", "CPU of the console's process and its render process (cores, start included)"),
-                       ("browser_cpu", "CPU of the browser (chromedriver and what it waited for; cores)")):
+                       ("browser_cpu", "CPU of the browser (chromedriver and what it waited for; cores)"),
+                       ("host_steal_pct", "host CPU time stolen by the hypervisor (%)")):
         cells = []
         for c in conditions:
             values = [f[key] for f in rows[c]["figures"] if key in f]

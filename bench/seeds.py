@@ -42,7 +42,10 @@ Round 1 (9000-9019) is spent: its scenes were looked at in round 1, and 8 of the
 through rtde after driver changes (bench/reports/throughput_round2b.txt). Round 2 (9100-9119) was
 fixed here on 2026-12-20, before any run on it, after the driver changes of that evening (the
 ur-rtde threads' priorities, the GIL switch interval, the loopback clock), which were chosen and
-checked on TUNE_DEPLOY scenes 1000-1007 only.
+checked on TUNE_DEPLOY scenes 1000-1007 only; it is spent (run in round 3, 8 of its scenes
+through rtde). Round 3 (9200-9219) was fixed here on 2026-12-21, before any run on it, after the
+loopback controller's cheaper cycle and the benchmark's host-CPU and controller-timing columns,
+which were checked on TUNE_DEPLOY scenes 1000-1002 only.
 """
 from __future__ import annotations
 
@@ -58,5 +61,5 @@ TEACH_DEPLOY_SEEDS: tuple[int, ...] = tuple(range(8200, 8210))
 SPENT_TEACH_DEPLOY_SEEDS: tuple[int, ...] = tuple(range(8000, 8010))
 ONBOARD_LIVE_DEPLOY_SEEDS: tuple[int, ...] = tuple(range(8300, 8310))
 SPENT_ONBOARD_LIVE_DEPLOY_SEEDS: tuple[int, ...] = tuple(range(8100, 8110))
-THROUGHPUT_DEPLOY_SEEDS: tuple[int, ...] = tuple(range(9100, 9120))
-SPENT_THROUGHPUT_DEPLOY_SEEDS: tuple[int, ...] = tuple(range(9000, 9020))
+THROUGHPUT_DEPLOY_SEEDS: tuple[int, ...] = tuple(range(9200, 9220))
+SPENT_THROUGHPUT_DEPLOY_SEEDS: tuple[int, ...] = tuple(range(9000, 9020)) + tuple(range(9100, 9120))
