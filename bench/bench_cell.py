@@ -208,11 +208,11 @@ def host(rows: list[dict]) -> str:
     for r in rows:
         cpu, t = r["host_cpu"] or {}, r["controller_timing"]
         steals = [x["host_cpu"]["steal"] for x in r["scenes"] if x["host_cpu"]]
-        pct = (lambda k: f"{100 * cpu[k]:.0f} %" if k in cpu else "n/a")
+        pct = {k: f"{100 * v:.0f} %" for k, v in cpu.items()}
         loop = (f"{t['late']} of {t['cycles']} | {t['very_late']} | {1e3 * t['worst_s']:.0f}" if t else "- | - | -")
         span = f"{100 * min(steals):.0f}-{100 * max(steals):.0f} %" if steals else "n/a"
-        lines.append(f"| {r['mode']} | {r['arm']} | {r['speed']:.2f} | {pct('busy')} | {pct('idle')} | "
-                     f"{pct('steal')} | {span} | {loop} | {r['limit_violations']} |")
+        lines.append(f"| {r['mode']} | {r['arm']} | {r['speed']:.2f} | {pct.get('busy', 'n/a')} | "
+                     f"{pct.get('idle', 'n/a')} | {pct.get('steal', 'n/a')} | {span} | {loop} | {r['limit_violations']} |")
     return "\n".join(lines)
 
 

@@ -57,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
 def serve(args: argparse.Namespace) -> int:
     """Run the controller until its parent exits, the idle timeout, SIGTERM/SIGINT or a dashboard
     `shutdown`. Prints one line `UR-SIM-CONTROLLER READY <host>` on stdout once it listens, and
-`UR-SIM-CONTROLLER TIMING <json>` (sim.ur_controller.loop_timing) as it exits."""
+    `UR-SIM-CONTROLLER TIMING <json>` (sim.ur_controller.loop_timing) as it exits."""
     logging.basicConfig(level=[logging.WARNING, logging.INFO, logging.DEBUG][min(args.verbose, 2)],
                         format="%(asctime)s ur_controller %(levelname)s %(message)s", stream=sys.stderr)
     from motion.transforms import T_from_pose_vector
