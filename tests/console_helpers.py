@@ -37,6 +37,15 @@ class ConsoleRun:
                 raise AssertionError(f"the run ended ({self.runner.state.value}) before {what}")
             time.sleep(0.02)
 
+    def close(self, timeout_s: float = 30.0) -> None:
+        """Stop the run if it is still going (a failed test left it paused or waiting: its daemon
+        thread would outlive the test with its GL contexts and crash the interpreter at exit, as
+        CI saw once), wait for it to end, then close the console."""
+        if self.thread.is_alive():
+            self.console.controls.request("stop")
+            self.thread.join(timeout_s)
+        self.console.close()
+
     def finish(self, timeout_s: float = 90.0) -> dict:
         self.thread.join(timeout_s)
         assert not self.thread.is_alive(), f"the run did not end within {timeout_s:g} s ({self.runner.state.value})"

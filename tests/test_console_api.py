@@ -141,7 +141,7 @@ def test_a_simulated_run_is_watched_paused_and_resumed(tmp_path):
             time.sleep(0.02)
     finally:
         listener.close()
-        run.console.close()
+        run.close()
     assert summary["final_state"] == "DONE" and summary["identified"] == 1
     assert summary["limit_violations"] == 0 and summary["faults"] == []      # the pause's ramps included
     hover = [s for c in run.runner.rec.cycles for s in c["states"] if s["state"] == "HOVER"]
@@ -173,6 +173,6 @@ def test_recovery_done_answers_a_fault_as_on_hardware(tmp_path):
         assert post(run.console, "recovered").json()["accepted"]
         summary = run.finish()
     finally:
-        run.console.close()
+        run.close()
     assert summary["final_state"] == "DONE" and len(summary["faults"]) == 1
 

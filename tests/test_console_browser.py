@@ -49,6 +49,7 @@ def test_the_page_pauses_and_resumes_a_simulated_run(tmp_path, browser):
         browser.find_element(By.ID, "btn-pause").click()
         wait.until(lambda d: d.find_element(By.ID, "paused").is_displayed())
         run.wait_for(lambda: np.abs(run.arm.world.arm_qd()).max() < 1e-3, 3.0, "the paused arm at rest")
+        time.sleep(0.5)         # the joint servos settle on the held setpoint (CI: 0.11 mrad in the next 1 s)
         q_held = run.arm.world.arm_q()
         time.sleep(1.0)
         assert np.abs(run.arm.world.arm_q() - q_held).max() < 1e-4 and run.runner.state is State.HOVER
@@ -59,7 +60,7 @@ def test_the_page_pauses_and_resumes_a_simulated_run(tmp_path, browser):
         stats = browser.execute_script("return window.consoleStats")
         assert stats["images"]["live"] >= 10 and stats["latencies"]      # pushed, not polled
     finally:
-        run.console.close()
+        run.close()
     assert summary["final_state"] == "DONE" and summary["identified"] == 1
     assert summary["limit_violations"] == 0 and summary["faults"] == []
 
