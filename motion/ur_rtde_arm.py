@@ -108,6 +108,7 @@ ramps at its acceleration bound the loopback arm's acceleration at 2 ms resoluti
 KICK_WHILE_FROZEN_S = 0.05          # watchdog kick period while a pause holds the plan (s)
 START_TOLERANCE_RAD = 1e-3           # a plan must start this close to getActualQ (rad, any joint)
 FINAL_TOLERANCE_RAD = 1e-3           # after settling, the arm must be this close to the goal (rad)
+REST_SPEED_RAD_S = 5e-3              # recover() returns once every joint is slower than this (rad/s)
 STOP_CAUSE_GRACE_S = 0.02            # a stopped program is looked at this long for its safety cause (s)
 WATCHDOG_HZ = 2.0
 """The controller's RTDE watchdog, armed while streaming: the program stops when no command
@@ -819,7 +820,9 @@ class UrRtdeArm:
         then, in every case where the program is not playing (paused, stopped, ended), restart it:
         dashboard `stop`, clear the RTDE command register (a re-uploaded script runs whatever
         command it finds there first; any ur-rtde command refused while no program runs clears it),
-        re-upload, wait until it plays, set and verify the TCP, clear the latch.
+        re-upload, wait until it plays, set and verify the TCP, clear the latch; last, wait until
+        the arm is at rest (a stopped program's arm brakes on its own, at a few rad/s^2, for up to
+        a second: a plan made from `q()` before then starts where the arm no longer is).
 
         Each wait is bounded by `recovery_timeout_s`. Raises EmergencyStop / SafeguardStop with the
         operator's instructions when no `operator` was given or the state did not come back, and
@@ -849,6 +852,8 @@ class UrRtdeArm:
             raise ArmFault(f"the controller is in {SAFETY_MODES.get(mode, mode)}; clear it on the pendant first")
         if int(r.getRuntimeState()) != RUNTIME_PLAYING or self._latched is not None:
             self._restart_program()
+        self._wait_until(lambda: float(np.abs(r.getActualQd()).max()) < REST_SPEED_RAD_S,
+                         time.monotonic() + self.recovery_timeout_s, "the arm to come to rest")
         latched, self._latched = self._latched, None
         st = self.status()
         if st.state is not ArmState.OK:

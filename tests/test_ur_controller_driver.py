@@ -154,6 +154,22 @@ def test_driver_safeguard_stop_is_reported_as_such_and_needs_the_safeguard_reset
     arm.move_to(HOME_Q, speed_fraction=0.2)
 
 
+def test_recover_returns_with_the_arm_at_rest_after_a_program_stop_at_full_speed(arm):
+    # a stopped program's arm brakes on its own (the loopback: 4 rad/s^2, 0.75 s from 3 rad/s);
+    # the cell plans its way home from q() right after recover(), so q() must not move on
+    plan = TrajectoryPlanner(MODEL).joint(arm.q(), HOME_Q + np.array([2.5, 0, 0, 0, 0, 0]), 1.0)
+    threading.Timer(0.6, lambda: _dashboard("sim pendant stop")).start()
+    with pytest.raises(ur_rtde_arm.ProgramStopped):
+        arm.execute(plan)
+    arm.recover()
+    assert np.abs(arm._receive.getActualQd()).max() < ur_rtde_arm.REST_SPEED_RAD_S
+    q_after = arm.q()
+    time.sleep(0.3)
+    assert np.abs(arm.q() - q_after).max() < ur_rtde_arm.START_TOLERANCE_RAD
+    arm.move_to(HOME_Q, speed_fraction=0.5)                  # a plan from q() is accepted
+    assert np.abs(arm.q() - HOME_Q).max() < 1e-3
+
+
 def test_driver_local_control_stops_the_program_and_recovery_says_remote(arm):
     plan = TrajectoryPlanner(MODEL).joint(arm.q(), HOME_Q + np.array([0.5, 0, 0, 0, 0, 0]), 0.3)
     threading.Timer(0.4, lambda: _dashboard("sim local")).start()

@@ -88,7 +88,8 @@ def test_pendant_pause_refuses_servoj_until_play(controller):
         assert dashboard("sim pendant pause") == "Pausing program"
         assert wait_for(lambda: r.getRuntimeState() in (PAUSING, PAUSED), 1.0)
         assert wait_for(lambda: r.getRuntimeState() == PAUSED, 2.0)
-        assert not c.isProgramRunning()
+        # the control interface reads the state on its own receive thread, maybe a package later
+        assert wait_for(lambda: not c.isProgramRunning(), 1.0)
         assert not any(servo_hold(c, q0, 20))          # refused, False, no exception
         assert dashboard("sim pendant play") == "Starting program"
         assert wait_for(c.isProgramRunning, 1.0)
