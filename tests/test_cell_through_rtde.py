@@ -178,3 +178,17 @@ def test_cell_cycle_through_rtde_matches_simarm(recognizer, through_simarm, tmp_
               f"stream took {min(stretches):.2f}-{max(stretches):.2f} x the plan duration; error against "
               f"the plan clock {max(timing) * 1e3:.1f} mrad (host timing, not asserted)")
         assert max(deviations) <= 1e-3
+
+
+def test_sim_through_rtde_reports_the_loopback_controllers_timing(tmp_path, capsys):
+    from cell.cli import main
+
+    report = tmp_path / "report.json"
+    with hang_guard(TEST_TIMEOUT_S):
+        rc = main(["sim", "--parts", "nut_g", "--through-rtde", "--runs-dir", str(tmp_path / "runs"),
+                   "--report", str(report)])
+    assert rc == 0
+    timing = json.loads(report.read_text())["loopback_controller_timing"]
+    assert timing["period_s"] == 0.002 and timing["cycles"] > 500        # a cycle lasts seconds
+    assert 0 <= timing["very_late"] <= timing["late"] <= timing["cycles"]
+    assert f"of {timing['cycles']} control cycles" in capsys.readouterr().out

@@ -186,11 +186,16 @@ def run(args: argparse.Namespace) -> int:
             console.close()
         if controller is not None:
             controller.stop()
-    extra = {"arm": "UrRtdeArm via the loopback controller"} if args.through_rtde else {}
+    extra = {}
+    if args.through_rtde:
+        # how punctual the loopback controller was: a late one replays setpoints (violations)
+        extra = {"arm": "UrRtdeArm via the loopback controller", "loopback_controller_timing": controller.timing()}
     summary = merge_summaries(summaries, run_dir, **identity.to_dict(), **extra)
     write_report(run_dir / "summary.json", summary)
     print(summary_table(cycles))
     print_summary(summary)
+    if args.through_rtde:
+        print_loopback_timing(summary["loopback_controller_timing"])
     if video is not None:
         print(f"video: {args.record} ({video.frames} frames at {video.fps:g} fps)")
     write_report(args.report, summary)
@@ -272,6 +277,20 @@ def _median_state_times(summaries: list[dict]) -> dict:
 
 def _mm(value: float | None) -> str:
     return "-" if value is None else f"{value:.2f}"
+
+
+def print_loopback_timing(timing: dict | None) -> None:
+    """One line on how punctually the loopback controller's 2 ms loop ran (a real controller is
+    never late; this one shares the host's CPUs, and a late cycle replays the last setpoint)."""
+    from sim.ur_controller.loop_timing import LoopTiming
+
+    if timing is None:
+        print("loopback controller: no timing (it did not exit in order)")
+        return
+    late = LoopTiming(**timing)
+    note = (": acceleration violations through rtde on this host can be its lateness, not the plans "
+            "(bench/reports/throughput.md, round 4)" if late.very_late else "")
+    print(f"loopback controller: {late.describe()}{note}")
 
 
 def print_summary(summary: dict) -> None:
