@@ -211,12 +211,12 @@ def _stats(err: np.ndarray) -> dict[str, float]:
 
 
 def jitter(runs: int, warmup: int, lines: list[str], browser_as_root: bool = False,
-           conditions: tuple[str, ...] = CONDITIONS) -> dict:
+           conditions: tuple[str, ...] = CONDITIONS) -> tuple[dict, dict | None]:
     """`warmup` rounds not counted, then `runs` rounds of the conditions, alternating; each run's
     line is appended to `lines`. Returns per condition the period errors of each counted run
     ("errors", ms) and its console figures ("figures", with the share of the host's CPU time the
-    hypervisor stole during the run); "controller_timing": the loopback loop's punctuality over
-    all runs (sim.ur_controller.loop_timing)."""
+    hypervisor stole during the run), and the loopback loop's punctuality over all runs
+    (`ControllerProcess.timing()`)."""
     from cell.config import CellConfig
     from cell.rtde_cell import launch_cell_controller
 
@@ -236,8 +236,7 @@ def jitter(runs: int, warmup: int, lines: list[str], browser_as_root: bool = Fal
                 if k >= warmup:
                     rows[condition]["errors"].append(err)
                     rows[condition]["figures"].append(figures)
-    rows["controller_timing"] = controller.timing()
-    return rows
+    return rows, controller.timing()
 
 
 def paired_bootstrap(errors: dict[str, list[np.ndarray]], metric: str, draws: int = BOOTSTRAP_DRAWS,
@@ -276,11 +275,11 @@ def rounds_for(runs: int, lo: float, hi: float, target: float = TARGET) -> int:
     return int(np.ceil(runs * (half / np.log(target)) ** 2))
 
 
-def report(rows: dict, runs: int, warmup: int, load: tuple[float, float], browser_as_root: bool = False) -> str:
-    from sim.ur_controller.loop_timing import LoopTiming
+def report(rows: dict, timing: dict | None, runs: int, warmup: int, load: tuple[float, float],
+           browser_as_root: bool = False) -> str:
+    from sim.ur_controller.loop_timing import describe_timing
 
-    timing = rows.get("controller_timing")
-    conditions = tuple(c for c in rows if c != "controller_timing")
+    conditions = tuple(rows)
     pooled = {c: _stats(np.concatenate(rows[c]["errors"])) for c in conditions}
     lines = [f"servoJ period error over one cycle of `sim --through-rtde --parts {','.join(PARTS)}` at 500 Hz: "
              f"{runs} rounds of the {len(conditions)} conditions, alternating, after {warmup} warm-up round(s) "
@@ -290,7 +289,7 @@ def report(rows: dict, runs: int, warmup: int, load: tuple[float, float], browse
              + ("as root's (its compositor and IO threads at nice -8)" if browser_as_root
                 else "as a user's (it cannot raise its threads' priority)"),
              "", "The loopback controller over all runs, warm-up included: "
-             + (LoopTiming(**timing).describe() if timing else "no timing (it did not exit in order)") + ".", "",
+             + describe_timing(timing) + ".", "",
              "| metric | " + " | ".join(conditions) + " |", "|---|" + "---:|" * len(conditions)]
     for key, label in (("p50", "period error p50 (ms)"), ("p99", "period error p99 (ms)"),
                        ("max", "period error max (ms)"), ("std", "period error std (ms)"), ("n", "periods")):
@@ -386,8 +385,8 @@ def main() -> None:
                  f"got {args.conditions!r}")
     lines: list[str] = []
     load0 = os.getloadavg()[0]
-    rows = jitter(args.runs, args.warmup, lines, args.browser_as_root, conditions)
-    table = report(rows, args.runs, args.warmup, (load0, os.getloadavg()[0]), args.browser_as_root)
+    rows, timing = jitter(args.runs, args.warmup, lines, args.browser_as_root, conditions)
+    table = report(rows, timing, args.runs, args.warmup, (load0, os.getloadavg()[0]), args.browser_as_root)
     print(table)
     if args.out is not None:
         runs = "\n".join(f"    {line}" for line in lines)

@@ -26,7 +26,7 @@ from motion.transforms import T_from_pose_vector  # noqa: E402
 from sim.factory_calibration import sim_robot_serial  # noqa: E402
 from sim.layout import HOME_Q  # noqa: E402
 from sim.ur_controller import launch, require_loopback, NotLoopback  # noqa: E402
-from sim.ur_controller.loop_timing import LoopTiming  # noqa: E402
+from sim.ur_controller.loop_timing import LoopTiming, describe_timing  # noqa: E402
 import loopback_helpers as loopback  # noqa: E402
 
 HOST = "127.0.0.1"
@@ -410,6 +410,8 @@ def test_loop_timing_counts_late_and_very_late_cycles():
     assert (timing.cycles, timing.late, timing.very_late) == (7, 4, 2)
     assert timing.worst_s == 0.012
     assert "4 of 7 control cycles" in timing.describe() and "12.0 ms" in timing.describe()
+    assert describe_timing(timing.to_dict()) == timing.describe()          # read back from the TIMING line
+    assert "no timing" in describe_timing(None)
 
 
 def _pid_alive(pid: int) -> bool:

@@ -282,15 +282,11 @@ def _mm(value: float | None) -> str:
 def print_loopback_timing(timing: dict | None) -> None:
     """One line on how punctually the loopback controller's 2 ms loop ran (a real controller is
     never late; this one shares the host's CPUs, and a late cycle replays the last setpoint)."""
-    from sim.ur_controller.loop_timing import LoopTiming
+    from sim.ur_controller.loop_timing import describe_timing
 
-    if timing is None:
-        print("loopback controller: no timing (it did not exit in order)")
-        return
-    late = LoopTiming(**timing)
     note = (": acceleration violations through rtde on this host can be its lateness, not the plans "
-            "(bench/reports/throughput.md, round 4)" if late.very_late else "")
-    print(f"loopback controller: {late.describe()}{note}")
+            "(bench/reports/throughput.md, round 4)" if timing and timing["very_late"] else "")
+    print(f"loopback controller: {describe_timing(timing)}{note}")
 
 
 def print_summary(summary: dict) -> None:

@@ -36,3 +36,9 @@ class LoopTiming:
                 f"{self.period_s * 1e3:g} ms late, {self.very_late} more than "
                 f"{VERY_LATE_PERIODS * self.period_s * 1e3:g} ms, the latest {self.worst_s * 1e3:.1f} ms; "
                 f"{self.resyncs} clock restarts")
+
+
+def describe_timing(timing: dict | None) -> str:
+    """`LoopTiming.describe()` of a timing read back from the controller's TIMING line
+    (`ControllerProcess.timing()`); None: it did not exit in order."""
+    return LoopTiming(**timing).describe() if timing else "no timing (it did not exit in order)"
