@@ -217,7 +217,7 @@ def host(rows: list[dict]) -> str:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", choices=("tune", "report"), default="tune",
                     help="TUNE_DEPLOY (default) or THROUGHPUT_DEPLOY, the held-out seeds of bench/seeds.py")
     ap.add_argument("--n-seeds", type=int, default=None, help="only the first N seeds of the set")

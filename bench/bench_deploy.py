@@ -118,7 +118,7 @@ def print_table(groups: dict[str, dict]) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", choices=("tune", "spent", "report", "arms", "teach", "onboard_live"), default="tune",
                     help="seed set from bench/seeds.py (default tune; spent: an earlier report round, now "
                          "diagnosis data; report only for the held-out numbers; arms: the arm comparison's; "

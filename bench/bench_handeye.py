@@ -103,7 +103,7 @@ def plot(cells: list[dict], path: Path, regime: str) -> None:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", type=Path, default=Path("/tmp"))
     ap.add_argument("--runs", type=int, default=8)
     ap.add_argument("--seed", type=int, default=0)

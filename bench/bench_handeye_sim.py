@@ -42,7 +42,7 @@ def row(label: str, values: dict) -> str:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=seed_list, default=seed_list("0-7"), help="e.g. 0-7 or 0,3,5 (default 0-7)")
     ap.add_argument("--out", type=Path, default=Path("/tmp"))
     args = ap.parse_args()

@@ -99,7 +99,7 @@ def _build(backbone, tmp: Path, rng) -> Recognizer:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--parts", type=int, default=10)
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--accuracy-scenes", type=int, default=6)

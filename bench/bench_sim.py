@@ -53,7 +53,7 @@ def time_physics(with_parts: bool, repeats: int, steps: int = 2000) -> float:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--repeats", type=int, default=20)
     args = ap.parse_args()
     rows = []

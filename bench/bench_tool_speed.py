@@ -27,7 +27,7 @@ PARTS_XY = ((0.45, -0.35), (0.25, -0.55), (-0.30, -0.50), (0.05, -0.70))   # m, 
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--limit-mm-s", type=float, default=250.0, help="tool speed bound (mm/s)")
     ap.add_argument("--speed", type=float, default=None, help="speed fraction (default: the config's 0.5)")
     ap.add_argument("--runs", type=int, default=5)

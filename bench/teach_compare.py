@@ -62,7 +62,7 @@ def per_class(summaries: dict[str, dict]) -> dict[str, Counter]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("runs", nargs="+", help="LABEL=bench_deploy.json, or LABEL=its --work folder")
     ap.add_argument("--classes", default=None, help="comma-separated classes to list (default all)")
     args = ap.parse_args(argv)
