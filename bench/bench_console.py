@@ -2,8 +2,8 @@
 cycle through the real driver, with and without a console and one browser.
 
 Each run is one full cycle of `caliper-cell sim --through-rtde --parts nut_g` (the unchanged
-CellRunner; UrRtdeArm streams servoJ at 500 Hz through the real ur-rtde client to the loopback
-controller), in three conditions, alternating:
+CellRunner; UrRtdeArm streams a servoJ setpoint every SERVO_PERIODS control periods of the 500 Hz
+loopback controller, 12 ms, through the real ur-rtde client), in three conditions, alternating:
 
 - `no console`: the plain run;
 - `console + browser`: the console attached (its process: the server's state pushes, the
@@ -15,14 +15,14 @@ controller), in three conditions, alternating:
   socket, no thread in the cell's process).
 
 Every servoJ call's start is timed on the streaming thread (perf_counter); the period error is
-|t[i+1] - t[i] - 2 ms| within each plan (the gaps between plans are not periods). Printed per
-condition over its periods pooled across runs: p50 / p99 / max period error and its standard
-deviation (ms); the p99 and std against no console with a 95 % interval from a bootstrap over
-rounds (READING says why and how to read it); for the console, median over runs: the images per
-second the browser received and the server published, the delay from each transition of the
-cell to the page (JavaScript, same machine's clock), and how long the console's observer calls
-took on the runner's thread (all the console ever does there: the controls' bookkeeping and one
-non-blocking pipe write).
+|t[i+1] - t[i] - 12 ms| between two calls of one plan's stream thread (the gaps between plans are
+not periods). Printed per condition over its periods pooled across runs: p50 / p99 / max period
+error and its standard deviation (ms); the p99 and std against no console with a 95 % interval from
+a bootstrap over rounds (READING says why and how to read it); for the console, median over runs:
+the images per second the browser received and the server published, the delay from each transition
+of the cell to the page (JavaScript, same machine's clock), and how long the console's observer
+calls took on the runner's thread (all the console ever does there: the controls' bookkeeping and
+one non-blocking pipe write).
 
     python bench/bench_console.py [--runs 10] [--warmup 1] [--out bench/reports/console.md]
     python bench/bench_console.py --screenshot bench/figures/console.png     # the README's picture
@@ -45,6 +45,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_rtde import _Timed  # noqa: E402  (the servoJ timer of the driver's own bench)
 from host_cpu import CpuTimes, cpu_shares  # noqa: E402
+
+from motion.ur_rtde_arm import SERVO_PERIODS  # noqa: E402
 
 CONDITIONS = ("no console", "console + browser", "console + browser + stalled client")
 DIAGNOSTIC = ("console without a page",     # --conditions: the console attached, started over HTTP, no page open
@@ -71,11 +73,13 @@ def _setpoint_period_s(arm) -> float:
     return arm.control_period_s * getattr(arm, "servo_periods", 1)
 
 
-def _period_errors_ms(calls: list[tuple[float, float]], dt: float) -> np.ndarray:
-    """|period - dt| (ms) between consecutive servoJ starts of one plan (a gap over 10 dt: the next plan)."""
+def _period_errors_ms(calls: list[tuple[float, float]], threads: list, dt: float) -> np.ndarray:
+    """|period - dt| (ms) between consecutive servoJ starts of one plan: two calls made by one
+    stream thread (`_Timed.threads`; each plan streams from its own). The pause between two plans
+    is not a period, however short."""
     starts = np.array([a for a, _ in calls])
-    periods = np.diff(starts)
-    return np.abs(periods[periods < 10 * dt] - dt) * 1e3
+    same_plan = np.array([a is b for a, b in zip(threads[:-1], threads[1:])], dtype=bool)
+    return np.abs(np.diff(starts)[same_plan] - dt) * 1e3
 
 
 def _timed(observe, durations: list[tuple[float, float]]):
@@ -147,7 +151,7 @@ def one_run(condition: str, tmp: Path, browser_as_root: bool = False) -> tuple[n
         wall = time.monotonic() - t0
         if summary["final_state"] != "DONE":
             raise RuntimeError(f"{condition}: the run ended {summary['final_state']}: {summary['faults']}")
-        err = _period_errors_ms(timers[0].calls, _setpoint_period_s(arm))
+        err = _period_errors_ms(timers[0].calls, timers[0].threads, _setpoint_period_s(arm))
         if console is not None:
             out.update(hook_p99_us=1e6 * float(np.percentile([w for w, _ in hook_s], 99)),
                        hook_max_us=1e6 * float(max(w for w, _ in hook_s)),
@@ -281,7 +285,8 @@ def report(rows: dict, timing: dict | None, runs: int, warmup: int, load: tuple[
 
     conditions = tuple(rows)
     pooled = {c: _stats(np.concatenate(rows[c]["errors"])) for c in conditions}
-    lines = [f"servoJ period error over one cycle of `sim --through-rtde --parts {','.join(PARTS)}` at 500 Hz: "
+    lines = [f"servoJ period error over one cycle of `sim --through-rtde --parts {','.join(PARTS)}` (a setpoint every "
+             f"{SERVO_PERIODS} periods of the 500 Hz controller): "
              f"{runs} rounds of the {len(conditions)} conditions, alternating, after {warmup} warm-up round(s) "
              "not counted; "
              f"periods pooled over a condition's runs; load average {load[0]:.1f} at the start, {load[1]:.1f} at "

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import threading
 import time
 
 import numpy as np
@@ -101,16 +102,20 @@ def _dashboard(cmd: str) -> str:
 
 
 class _Timed:
-    """Forwards to a ur-rtde RTDEControlInterface; records (start, end) perf_counter s of servoJ."""
+    """Forwards to a ur-rtde RTDEControlInterface; records (start, end) perf_counter s of servoJ
+    in `calls` and, beside each, the thread that made it in `threads` (UrRtdeArm.execute streams
+    each plan from a thread of its own, so a change of thread is a change of plan)."""
 
     def __init__(self, control) -> None:
         self._c = control
         self.calls: list[tuple[float, float]] = []
+        self.threads: list[threading.Thread] = []
 
     def servoJ(self, *args):
         t = time.perf_counter()
         ok = self._c.servoJ(*args)
         self.calls.append((t, time.perf_counter()))
+        self.threads.append(threading.current_thread())
         return ok
 
     def __getattr__(self, name):
