@@ -24,15 +24,22 @@ from cell.selection import Judgement
 
 
 def new_run_dir(root: str | Path = "runs", name: str = "run") -> Path:
-    """A fresh directory runs/<name>-YYYYmmdd-HHMMSS[-k]."""
+    """A fresh directory runs/<name>-YYYYmmdd-HHMMSS[-k], claimed by creating it: two runs started
+    in the same second (two processes sharing a runs folder, as bench_deploy's parallel scenes do)
+    get one each."""
     stamp = time.strftime("%Y%m%d-%H%M%S")
     base = Path(root) / f"{name}-{stamp}"
-    path, k = base, 1
-    while path.exists():
-        path = Path(f"{base}-{k}")
-        k += 1
-    (path / "captures").mkdir(parents=True)
-    return path
+    base.parent.mkdir(parents=True, exist_ok=True)
+    path, k = base, 0
+    while True:
+        try:
+            path.mkdir()
+        except FileExistsError:
+            k += 1
+            path = Path(f"{base}-{k}")
+            continue
+        (path / "captures").mkdir()
+        return path
 
 
 class RunRecorder:
