@@ -19,6 +19,14 @@ the component's own pixels). A coloured component gets no such fill: the depthle
 beside it are the projector's shadows between parts, and filling them would bridge two
 touching parts (measured: it lowered localisation recall on the tune tiers by 2.8 pp).
 
+The one exception is a part's stereo shadow on itself (`_shadow_cracks`): a lying screw's head
+hides a 1-2 px strip of its own shaft from the right imager, a crack right across the component
+that the erosion widens into a cut (a lone screw_i measured as a screw_c and a screw_f). Only
+runs of at most 2 depthless pixels along an image row, with the part's pixels of one colour at
+both ends and the nearer one on the right, are filled. Two touching parts of one colour whose only
+gap is such a shadow stay merged (measured on the tune tiers: one pair, two grey screws head to
+head; a 3 x 3 closing of every gap instead lost 14 parts, up to 1.7 pp of localisation recall).
+
 Parts that touch face to face leave no neck. Each part is printed in one colour, so a piece
 that is two colours, each in regions the size of a part, is split again with those regions as
 cores (`_colour_cores`), one colour off per pass. Black is left out of that test (no stable
@@ -35,6 +43,7 @@ import numpy as np
 
 from perception.frames import Intrinsics
 from perception.geometry import fill_holes
+from perception.mask_grow import chromaticity
 
 
 @dataclass(frozen=True)
@@ -104,7 +113,7 @@ def _neck_cores(rgb: np.ndarray, depth: np.ndarray, comp: np.ndarray, near: np.n
     """The cores left by eroding the component (holes filled, a dark part's rim within `near`
     restored) by a disc of `radius_px`: one per part when parts touch at a neck (see the module
     docstring)."""
-    body = comp | _dark_dropout(rgb, depth, comp, near, table, params.dark_ratio)
+    body = comp | _dark_dropout(rgb, depth, comp, near, table, params.dark_ratio) | _shadow_cracks(rgb, depth, comp)
     core = cv2.erode(fill_holes(body).astype(np.uint8), _disc(radius_px))
     n, lab, stats, _ = cv2.connectedComponentsWithStats(core, connectivity=8)
     return [(lab == i) & comp for i in range(1, n)
@@ -122,6 +131,35 @@ def _watershed(rgb: np.ndarray, comp: np.ndarray, cores: list[np.ndarray]) -> li
         markers[core] = k + 2
     cv2.watershed(np.ascontiguousarray(rgb), markers)
     return _claim_leftovers([(markers == k + 2) & comp for k in range(len(cores))], comp)
+
+
+def _shadow_cracks(rgb: np.ndarray, depth: np.ndarray, comp: np.ndarray, max_px: int = 2,
+                   colour_tol: float = 0.03) -> np.ndarray:
+    """The depthless pixels of a part's own stereo occlusion shadow across it: a lying screw's
+    taller head hides the strip of shaft just left of it from the right imager (a band on the
+    left of a nearer edge, sim/d455.py; about 1 px at 0.6 m), which cracks the component across,
+    and eroding a crack cuts the part in two however wide the part is there.
+
+    A pixel counts when it lies in a run of at most `max_px` depthless pixels along an image row
+    (the stereo baseline is horizontal) with the component at both ends, the right end nearer than
+    the left (the occluder is on the right), and both ends of one colour (chromaticity within
+    `colour_tol`): one part is printed in one colour, so the shadow of one part across another of
+    a different colour stays a cut."""
+    out = np.zeros_like(comp)
+    chroma = chromaticity(rgb)
+    w = comp.shape[1]
+    for run in range(1, max_px + 1):
+        if w < run + 2:
+            break
+        gap = np.ones((comp.shape[0], w - run - 1), bool)
+        for k in range(run):
+            gap &= (depth[:, 1 + k:w - run + k] <= 0) & ~comp[:, 1 + k:w - run + k]
+        left, right = slice(0, w - run - 1), slice(run + 1, w)
+        crack = (gap & comp[:, left] & comp[:, right] & (depth[:, right] < depth[:, left])
+                 & (np.abs(chroma[:, left] - chroma[:, right]).max(axis=2) <= colour_tol))
+        for k in range(run):
+            out[:, 1 + k:w - run + k] |= crack
+    return out
 
 
 def _dark_dropout(rgb: np.ndarray, depth: np.ndarray, comp: np.ndarray, near: np.ndarray, table: float | None,

@@ -11,6 +11,7 @@ from perception.mask_grow import ColourGrowParams, chromaticity, grow_mask
 from perception.segment_depth import DepthSegmenter, DepthSegmenterParams
 from perception.split_touching import SplitParams
 from perception.synth import SynthPart, default_intrinsics, look_down_pose, render_scene
+from sim.d455 import DepthNoiseModel, d455_intrinsics
 
 K = default_intrinsics(640, 480)
 TABLE = (170, 150, 118)     # beige, like the workcell table
@@ -119,6 +120,40 @@ def test_a_lying_screw_head_and_shaft_stay_one_part():
     frame, ids = _frame([head, shaft])
     dets = _segment(frame, grow=True)
     assert len(dets) == 1 and _iou(dets[0].mask, ids >= 1) > 0.9
+
+
+def _screw_cracked_by_its_heads_shadow(head_rgb, shaft_rgb):
+    """A lying screw whose taller head hides a 1 px column of the shaft beside it from the right
+    imager (the D455's occlusion shadow, sim/d455.py): a crack across the depth component."""
+    K720 = d455_intrinsics(1280, 720)
+    head = SynthPart("box", (0.012, 0.030, 0.024), xy=(0.035, 0.0), rgb=head_rgb)
+    shaft = SynthPart("cylinder", (0.060, 0.008), xy=(0.0, 0.0), rgb=shaft_rgb)
+    frame, ids = render_scene(K720, look_down_pose(0.6), [head, shaft], table_rgb=TABLE, depth_noise_m=0.0004,
+                              rng=np.random.default_rng(0))
+    shadow = DepthNoiseModel().occlusion_shadow(frame.depth)
+    assert (shadow & (ids == 2)).any(axis=1)[(ids == 2).any(axis=1)].mean() > 0.8   # it crosses the shaft
+    frame.depth[shadow] = 0.0
+    return frame, ids
+
+
+def test_a_lying_screw_cracked_by_its_heads_stereo_shadow_stays_one_part():
+    # the neck erosion widens the crack into a cut however wide the shaft is (tune scene 1118's screw_i)
+    grey = (150, 150, 155)
+    frame, ids = _screw_cracked_by_its_heads_shadow(grey, grey)
+    dets = _segment(frame, grow=False)
+    assert len(dets) == 1, [int(d.mask.sum()) for d in dets]
+    assert _iou(dets[0].mask, ids >= 1) > 0.9
+
+
+def test_a_shadow_between_two_colours_stays_a_cut():
+    # the same crack between a red part and a blue one is two parts touching (the colour split is
+    # off, so only the crack rule decides)
+    frame, ids = _screw_cracked_by_its_heads_shadow((200, 35, 35), (40, 90, 200))
+    seg = DepthSegmenter(DepthSegmenterParams(colour_grow=None, split=SplitParams(colour_split=False)))
+    dets = seg.segment(frame)
+    assert len(dets) == 2
+    for i in (1, 2):
+        assert max(_iou(d.mask, ids == i) for d in dets) > 0.8
 
 
 def _black_screw_with_dropout_at_the_head():
