@@ -45,7 +45,15 @@ ur-rtde threads' priorities, the GIL switch interval, the loopback clock), which
 checked on TUNE_DEPLOY scenes 1000-1007 only; it is spent (run in round 3, 8 of its scenes
 through rtde). Round 3 (9200-9219) was fixed here on 2026-12-21, before any run on it, after the
 loopback controller's cheaper cycle and the benchmark's host-CPU and controller-timing columns,
-which were checked on TUNE_DEPLOY scenes 1000-1002 only.
+which were checked on TUNE_DEPLOY scenes 1000-1002 only. Round 3 is spent: its one wrong pointing
+(scene 9217, a lone screw_i cut in two by the touching-part split) led to the shadow-crack fill of
+perception/split_touching.py, found and checked on TUNE_LONE_PART seed 1118 and the tune tiers.
+Round 4 (9300-9319; throughput.md calls its run round 5) was fixed here on 2026-12-21, before any
+run on it.
+
+TUNE_LONE_PART: seeds of `bench/bench_lone_parts.py`, every class alone on the table (a scene of
+one part, `caliper-cell sim --parts CLASS --seed S`): the touching-part split must leave a single
+part whole. Tune data, chosen 2026-12-21 (none of them was in another set).
 """
 from __future__ import annotations
 
@@ -61,5 +69,7 @@ TEACH_DEPLOY_SEEDS: tuple[int, ...] = tuple(range(8200, 8210))
 SPENT_TEACH_DEPLOY_SEEDS: tuple[int, ...] = tuple(range(8000, 8010))
 ONBOARD_LIVE_DEPLOY_SEEDS: tuple[int, ...] = tuple(range(8300, 8310))
 SPENT_ONBOARD_LIVE_DEPLOY_SEEDS: tuple[int, ...] = tuple(range(8100, 8110))
-THROUGHPUT_DEPLOY_SEEDS: tuple[int, ...] = tuple(range(9200, 9220))
-SPENT_THROUGHPUT_DEPLOY_SEEDS: tuple[int, ...] = tuple(range(9000, 9020)) + tuple(range(9100, 9120))
+THROUGHPUT_DEPLOY_SEEDS: tuple[int, ...] = tuple(range(9300, 9320))
+SPENT_THROUGHPUT_DEPLOY_SEEDS: tuple[int, ...] = (tuple(range(9000, 9020)) + tuple(range(9100, 9120))
+                                                 + tuple(range(9200, 9220)))
+TUNE_LONE_PART_SEEDS: tuple[int, ...] = tuple(range(1100, 1140))

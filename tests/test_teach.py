@@ -296,7 +296,7 @@ def test_the_teach_acceptance_seeds_are_held_out_from_every_other_set():
     ours = [seeds.TEACH_DEPLOY_SEEDS, seeds.SPENT_TEACH_DEPLOY_SEEDS, seeds.ONBOARD_LIVE_DEPLOY_SEEDS,
             seeds.SPENT_ONBOARD_LIVE_DEPLOY_SEEDS]
     others = set(seeds.TUNE_DEPLOY_SEEDS + seeds.REPORT_DEPLOY_SEEDS + seeds.SPENT_DEPLOY_SEEDS + seeds.ARMS_DEPLOY_SEEDS
-                 + seeds.THROUGHPUT_DEPLOY_SEEDS + seeds.SPENT_THROUGHPUT_DEPLOY_SEEDS)
+                 + seeds.THROUGHPUT_DEPLOY_SEEDS + seeds.SPENT_THROUGHPUT_DEPLOY_SEEDS + seeds.TUNE_LONE_PART_SEEDS)
     for k, a in enumerate(ours):
         assert len(a) >= 10 and not set(a) & others
         for b in ours[k + 1:]:
