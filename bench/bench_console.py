@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import base64
+import json
 import os
 import resource
 import socket
@@ -56,14 +57,14 @@ TARGET = 1.10                 # issue 17: the jitter with a console within 10 % 
 BOOTSTRAP_DRAWS = 2000
 SETTLE_S = 3.0                # the page open and idle this long before Start (s)
 READING = """How to read it: the jitter is the servoJ period error of the streaming thread. A run's own p99
-moves by a factor of two from one run to the next on the same machine (the `p99 of single runs`
-row), so one run per condition, or a median of three, cannot tell 10 % apart. The figures above
+moves by a factor of two or three from one run to the next on the same machine (the `p99 of single
+runs` row), so one run per condition, or a median of three, cannot tell 10 % apart. The figures above
 pool each condition's periods over all its runs, and the interval resamples whole rounds (the
 runs of one round ran back to back, under the same load; periods within a run are not
 independent, its stalls come in bursts) 2000 times. The 10 % target is met where the interval's
 upper end is at most +10 %, missed where its lower end is above +10 %, and not decided where the
 interval spans +10 %: then only more rounds narrow it (its width shrinks about as one over the
-square root of the rounds). Live images and transition delays: the target is >= 2 images/s at
+square root of the rounds; `--rounds FILE` keeps them, so later runs add to them). Live images and transition delays: the target is >= 2 images/s at
 the page (1280 x 720) and a transition on the page within 200 ms."""
 
 
@@ -208,6 +209,23 @@ def _children_cpu_s() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
+def merge_saved_rounds(rows: dict, path: Path) -> dict:
+    """`rows` (per condition: "errors", a list of one array per counted run, and "figures") with the
+    rounds saved in `path` by earlier runs put first, and the union written back to `path` (JSON;
+    errors in ms at 1 us). The interval resamples whole rounds, so rounds measured on another
+    day pool with these as they are; a file of other conditions is refused."""
+    saved = json.loads(path.read_text()) if path.is_file() else {}
+    if saved and set(saved) != set(rows):
+        raise SystemExit(f"{path} holds rounds of the conditions {sorted(saved)}, not {sorted(rows)}; "
+                         "pass --conditions to match it or another --rounds file")
+    merged = {c: {"errors": [np.asarray(e, float) for e in saved.get(c, {}).get("errors", [])] + rows[c]["errors"],
+                  "figures": saved.get(c, {}).get("figures", []) + rows[c]["figures"]} for c in rows}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({c: {"errors": [np.round(e, 3).tolist() for e in m["errors"]],
+                                    "figures": m["figures"]} for c, m in merged.items()}))
+    return merged
+
+
 def _stats(err: np.ndarray) -> dict[str, float]:
     """p50 / p99 / max / std of period errors (ms) and how many."""
     return {"p50": float(np.percentile(err, 50)), "p99": float(np.percentile(err, 99)), "max": float(err.max()),
@@ -280,15 +298,18 @@ def rounds_for(runs: int, lo: float, hi: float, target: float = TARGET) -> int:
 
 
 def report(rows: dict, timing: dict | None, runs: int, warmup: int, load: tuple[float, float],
-           browser_as_root: bool = False) -> str:
+           browser_as_root: bool = False, saved: int = 0) -> str:
+    """The markdown tables over `runs` counted rounds (`saved` of them from earlier runs' --rounds
+    file; the warm-up, the load and the controller's timing are this run's)."""
     from sim.ur_controller.loop_timing import describe_timing
 
     conditions = tuple(rows)
     pooled = {c: _stats(np.concatenate(rows[c]["errors"])) for c in conditions}
     lines = [f"servoJ period error over one cycle of `sim --through-rtde --parts {','.join(PARTS)}` (a setpoint every "
              f"{SERVO_PERIODS} periods of the 500 Hz controller): "
-             f"{runs} rounds of the {len(conditions)} conditions, alternating, after {warmup} warm-up round(s) "
-             "not counted; "
+             f"{runs} rounds of the {len(conditions)} conditions, alternating"
+             + (f" ({saved} of them saved by earlier runs, --rounds)" if saved else "")
+             + f", after {warmup} warm-up round(s) not counted; "
              f"periods pooled over a condition's runs; load average {load[0]:.1f} at the start, {load[1]:.1f} at "
              f"the end, on {os.cpu_count()} CPUs; the browser "
              + ("as root's (its compositor and IO threads at nice -8)" if browser_as_root
@@ -376,6 +397,9 @@ def main() -> None:
                     help=f"the conditions, comma-separated, 'no console' first (default: the three above; also "
                          f"{', '.join(repr(c) for c in DIAGNOSTIC)})")
     ap.add_argument("--out", type=Path, default=None, help="also write the report here (markdown)")
+    ap.add_argument("--rounds", type=Path, default=None,
+                    help="JSON of the counted rounds: earlier runs' rounds in it are pooled with this run's, "
+                         "and the file is rewritten with all of them (narrows the interval across sessions)")
     ap.add_argument("--screenshot", type=Path, default=None, help="only save the page's screenshot here")
     args = ap.parse_args()
     if args.screenshot is not None:
@@ -391,13 +415,18 @@ def main() -> None:
     lines: list[str] = []
     load0 = os.getloadavg()[0]
     rows, timing = jitter(args.runs, args.warmup, lines, args.browser_as_root, conditions)
-    table = report(rows, timing, args.runs, args.warmup, (load0, os.getloadavg()[0]), args.browser_as_root)
+    if args.rounds is not None:
+        rows = merge_saved_rounds(rows, args.rounds)
+    rounds = len(rows["no console"]["errors"])
+    table = report(rows, timing, rounds, args.warmup, (load0, os.getloadavg()[0]), args.browser_as_root,
+                   saved=rounds - args.runs)
     print(table)
     if args.out is not None:
         runs = "\n".join(f"    {line}" for line in lines)
         command = " ".join(["python bench/bench_console.py", f"--runs {args.runs}", f"--warmup {args.warmup}"]
                            + (["--browser-as-root"] if args.browser_as_root else [])
-                           + ([f"--conditions '{args.conditions}'"] if conditions != CONDITIONS else []))
+                           + ([f"--conditions '{args.conditions}'"] if conditions != CONDITIONS else [])
+                           + ([f"--rounds {args.rounds}"] if args.rounds is not None else []))
         args.out.write_text(f"# Console vs control loop (issue 17)\n\n`{command}`\n\n{table}\n\n{READING}\n\n"
                             f"Each run:\n\n{runs}\n")
 

@@ -27,3 +27,30 @@ def test_one_plan_s_periods_are_all_counted():
     starts = np.cumsum([0.0] + [DT] * 9 + [0.05])
     err = bench_console._period_errors_ms([(s, s) for s in starts], [t] * len(starts), DT)
     assert len(err) == 10 and err.max() == pytest.approx(38.0)
+
+
+def _rows(seed, n):
+    rng = np.random.default_rng(seed)
+    return {c: {"errors": [rng.random(5) for _ in range(n)], "figures": [{"host_steal_pct": float(seed)}] * n}
+            for c in ("no console", "console + browser")}
+
+
+def test_saved_rounds_are_pooled_with_a_new_run_and_written_back(tmp_path):
+    path = tmp_path / "rounds.json"
+    first = bench_console.merge_saved_rounds(_rows(1, 2), path)          # no file yet: this run's rounds
+    assert len(first["no console"]["errors"]) == 2
+    second = bench_console.merge_saved_rounds(_rows(2, 3), path)
+    assert [len(second[c]["errors"]) for c in second] == [5, 5]
+    np.testing.assert_allclose(second["console + browser"]["errors"][0], first["console + browser"]["errors"][0],
+                               atol=1e-3)                                 # the saved round first, at 1 us
+    assert [f["host_steal_pct"] for f in second["no console"]["figures"]] == [1.0, 1.0, 2.0, 2.0, 2.0]
+    again = bench_console.merge_saved_rounds({c: {"errors": [], "figures": []} for c in second}, path)
+    assert len(again["no console"]["errors"]) == 5                       # the file holds all five
+
+
+def test_saved_rounds_of_other_conditions_are_refused(tmp_path):
+    path = tmp_path / "rounds.json"
+    bench_console.merge_saved_rounds(_rows(1, 2), path)
+    other = {c: {"errors": [np.zeros(3)], "figures": [{}]} for c in ("no console", "console without a page")}
+    with pytest.raises(SystemExit, match="pass --conditions to match it"):
+        bench_console.merge_saved_rounds(other, path)
