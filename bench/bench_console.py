@@ -48,6 +48,7 @@ from bench_rtde import _Timed  # noqa: E402  (the servoJ timer of the driver's o
 from host_cpu import CpuTimes, cpu_shares  # noqa: E402
 
 from motion.ur_rtde_arm import SERVO_PERIODS  # noqa: E402
+from perception.benchmark.layout import write_json  # noqa: E402
 
 CONDITIONS = ("no console", "console + browser", "console + browser + stalled client")
 DIAGNOSTIC = ("console without a page",     # --conditions: the console attached, started over HTTP, no page open
@@ -56,16 +57,17 @@ PARTS = ["nut_g"]
 TARGET = 1.10                 # issue 17: the jitter with a console within 10 % of the run without
 BOOTSTRAP_DRAWS = 2000
 SETTLE_S = 3.0                # the page open and idle this long before Start (s)
-READING = """How to read it: the jitter is the servoJ period error of the streaming thread. A run's own p99
-moves by a factor of two or three from one run to the next on the same machine (the `p99 of single
-runs` row), so one run per condition, or a median of three, cannot tell 10 % apart. The figures above
-pool each condition's periods over all its runs, and the interval resamples whole rounds (the
-runs of one round ran back to back, under the same load; periods within a run are not
+READING = """How to read it: the jitter is the servoJ period error of the streaming thread. A run's
+own p99 moves by a factor of two or three from one run to the next on the same machine (the `p99 of
+single runs` row), so one run per condition, or a median of three, cannot tell 10 % apart. The
+figures above pool each condition's periods over all its runs, and the interval resamples whole
+rounds (the runs of one round ran back to back, under the same load; periods within a run are not
 independent, its stalls come in bursts) 2000 times. The 10 % target is met where the interval's
 upper end is at most +10 %, missed where its lower end is above +10 %, and not decided where the
 interval spans +10 %: then only more rounds narrow it (its width shrinks about as one over the
-square root of the rounds; `--rounds FILE` keeps them, so later runs add to them). Live images and transition delays: the target is >= 2 images/s at
-the page (1280 x 720) and a transition on the page within 200 ms."""
+square root of the rounds; `--rounds FILE` keeps them, so later runs add to them). Live images and
+transition delays: the target is >= 2 images/s at the page (1280 x 720) and a transition on the
+page within 200 ms."""
 
 
 def _setpoint_period_s(arm) -> float:
@@ -211,18 +213,18 @@ def _children_cpu_s() -> float:
 
 def merge_saved_rounds(rows: dict, path: Path) -> dict:
     """`rows` (per condition: "errors", a list of one array per counted run, and "figures") with the
-    rounds saved in `path` by earlier runs put first, and the union written back to `path` (JSON;
-    errors in ms at 1 us). The interval resamples whole rounds, so rounds measured on another
-    day pool with these as they are; a file of other conditions is refused."""
+    rounds saved in `path` by earlier runs put first, and the union written back to `path` (JSON,
+    replaced atomically, so a run killed mid-write keeps the earlier rounds; errors in ms at 1 us).
+    The interval resamples whole rounds, so rounds measured on another day pool with these as they
+    are; a file of other conditions is refused."""
     saved = json.loads(path.read_text()) if path.is_file() else {}
     if saved and set(saved) != set(rows):
         raise SystemExit(f"{path} holds rounds of the conditions {sorted(saved)}, not {sorted(rows)}; "
                          "pass --conditions to match it or another --rounds file")
     merged = {c: {"errors": [np.asarray(e, float) for e in saved.get(c, {}).get("errors", [])] + rows[c]["errors"],
                   "figures": saved.get(c, {}).get("figures", []) + rows[c]["figures"]} for c in rows}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps({c: {"errors": [np.round(e, 3).tolist() for e in m["errors"]],
-                                    "figures": m["figures"]} for c, m in merged.items()}))
+    write_json(path, {c: {"errors": [np.round(e, 3).tolist() for e in m["errors"]], "figures": m["figures"]}
+                      for c, m in merged.items()})
     return merged
 
 
