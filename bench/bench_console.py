@@ -211,16 +211,28 @@ def _children_cpu_s() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
-def merge_saved_rounds(rows: dict, path: Path) -> dict:
-    """`rows` (per condition: "errors", a list of one array per counted run, and "figures") with the
-    rounds saved in `path` by earlier runs put first, and the union written back to `path` (JSON,
+def load_saved_rounds(path: Path, conditions: tuple[str, ...]) -> dict:
+    """The rounds an earlier run saved in `path` ({} when there is no file yet), checked before
+    any measuring: a file that is not JSON, or holds rounds of other conditions, is refused then,
+    not after the rounds it would have been pooled with."""
+    if not path.is_file():
+        return {}
+    try:
+        saved = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise SystemExit(f"--rounds {path} is not valid JSON ({err}); pass another file, or restore it from git")
+    if set(saved) != set(conditions):
+        raise SystemExit(f"--rounds {path} holds rounds of the conditions {sorted(saved)}, not {sorted(conditions)}; "
+                         "pass --conditions to match it or another --rounds file")
+    return saved
+
+
+def merge_saved_rounds(saved: dict, rows: dict, path: Path) -> dict:
+    """`rows` (per condition: "errors", a list of one array per counted run, and "figures") with
+    the `saved` rounds (`load_saved_rounds`) put first, and the union written back to `path` (JSON,
     replaced atomically, so a run killed mid-write keeps the earlier rounds; errors in ms at 1 us).
     The interval resamples whole rounds, so rounds measured on another day pool with these as they
-    are; a file of other conditions is refused."""
-    saved = json.loads(path.read_text()) if path.is_file() else {}
-    if saved and set(saved) != set(rows):
-        raise SystemExit(f"{path} holds rounds of the conditions {sorted(saved)}, not {sorted(rows)}; "
-                         "pass --conditions to match it or another --rounds file")
+    are."""
     merged = {c: {"errors": [np.asarray(e, float) for e in saved.get(c, {}).get("errors", [])] + rows[c]["errors"],
                   "figures": saved.get(c, {}).get("figures", []) + rows[c]["figures"]} for c in rows}
     write_json(path, {c: {"errors": [np.round(e, 3).tolist() for e in m["errors"]], "figures": m["figures"]}
@@ -414,11 +426,12 @@ def main() -> None:
     if unknown or conditions[0] != "no console":
         ap.error(f"--conditions: 'no console' first, then of {', '.join(CONDITIONS[1:] + DIAGNOSTIC)}; "
                  f"got {args.conditions!r}")
+    saved = load_saved_rounds(args.rounds, conditions) if args.rounds is not None else {}
     lines: list[str] = []
     load0 = os.getloadavg()[0]
     rows, timing = jitter(args.runs, args.warmup, lines, args.browser_as_root, conditions)
     if args.rounds is not None:
-        rows = merge_saved_rounds(rows, args.rounds)
+        rows = merge_saved_rounds(saved, rows, args.rounds)
     rounds = len(rows["no console"]["errors"])
     table = report(rows, timing, rounds, args.warmup, (load0, os.getloadavg()[0]), args.browser_as_root,
                    saved=rounds - args.runs)

@@ -35,22 +35,33 @@ def _rows(seed, n):
             for c in ("no console", "console + browser")}
 
 
+def _merge(rows, path):
+    return bench_console.merge_saved_rounds(bench_console.load_saved_rounds(path, tuple(rows)), rows, path)
+
+
 def test_saved_rounds_are_pooled_with_a_new_run_and_written_back(tmp_path):
     path = tmp_path / "rounds.json"
-    first = bench_console.merge_saved_rounds(_rows(1, 2), path)          # no file yet: this run's rounds
+    first = _merge(_rows(1, 2), path)                                     # no file yet: this run's rounds
     assert len(first["no console"]["errors"]) == 2
-    second = bench_console.merge_saved_rounds(_rows(2, 3), path)
+    second = _merge(_rows(2, 3), path)
     assert [len(second[c]["errors"]) for c in second] == [5, 5]
     np.testing.assert_allclose(second["console + browser"]["errors"][0], first["console + browser"]["errors"][0],
                                atol=1e-3)                                 # the saved round first, at 1 us
     assert [f["host_steal_pct"] for f in second["no console"]["figures"]] == [1.0, 1.0, 2.0, 2.0, 2.0]
-    again = bench_console.merge_saved_rounds({c: {"errors": [], "figures": []} for c in second}, path)
+    again = _merge({c: {"errors": [], "figures": []} for c in second}, path)
     assert len(again["no console"]["errors"]) == 5                       # the file holds all five
 
 
-def test_saved_rounds_of_other_conditions_are_refused(tmp_path):
+def test_saved_rounds_of_other_conditions_are_refused_before_measuring(tmp_path):
     path = tmp_path / "rounds.json"
-    bench_console.merge_saved_rounds(_rows(1, 2), path)
-    other = {c: {"errors": [np.zeros(3)], "figures": [{}]} for c in ("no console", "console without a page")}
+    _merge(_rows(1, 2), path)
     with pytest.raises(SystemExit, match="pass --conditions to match it"):
-        bench_console.merge_saved_rounds(other, path)
+        bench_console.load_saved_rounds(path, ("no console", "console without a page"))
+
+
+def test_a_corrupt_rounds_file_is_refused_before_measuring_and_left_alone(tmp_path):
+    path = tmp_path / "rounds.json"
+    path.write_text('{"no console": {"errors": [[0.1, 0.2')
+    with pytest.raises(SystemExit, match="is not valid JSON"):
+        bench_console.load_saved_rounds(path, ("no console", "console + browser"))
+    assert path.read_text() == '{"no console": {"errors": [[0.1, 0.2'
