@@ -153,6 +153,7 @@ def test_a_simulated_run_is_watched_paused_and_resumed(tmp_path):
     assert last["state"] == "DONE" and [t["to"] for t in last["transitions"]][-1] == "DONE"
     chain = last["transitions"]
     assert all(a["to"] == b["from"] for a, b in zip(chain, chain[1:]))              # none lost on the way
+    assert all(t["at"] <= t["seen"] <= last["t"] for t in chain)      # when the console's process read each
     assert {"from": "HOVER", "event": "ok"}.items() <= next(t for t in chain if t["from"] == "HOVER").items()
     assert len(listener.images[0]) >= 10 and len(listener.images[1]) >= 1
     assert listener.images[0][-1][1][:2] == b"\xff\xd8"                     # JPEG

@@ -59,6 +59,8 @@ def test_the_page_pauses_and_resumes_a_simulated_run(tmp_path, browser):
         assert "identified" in text(browser, "cycles")
         stats = browser.execute_script("return window.consoleStats")
         assert stats["images"]["live"] >= 10 and stats["latencies"]      # pushed, not polled
+        parts = np.array(stats["latencyParts"])           # read by the console, push waited, to the page (s)
+        assert parts.shape == (len(stats["latencies"]), 3) and (parts > -0.002).all()   # Date.now(): 1 ms steps
     finally:
         run.close()
     assert summary["final_state"] == "DONE" and summary["identified"] == 1

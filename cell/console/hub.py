@@ -88,7 +88,7 @@ class ConsoleHub:
                 self._controls = event["controls"]
                 if event["previous"] is not None:
                     self._transitions.append({"from": event["previous"], "event": event["event"],
-                                              "to": event["state"], "at": event["at"]})
+                                              "to": event["state"], "at": event["at"], "seen": time.time()})
             elif kind == "decision":
                 self._state["cycle"] = event["cycle"]
                 self._decision_ready.set()

@@ -6,8 +6,9 @@ const $ = (id) => document.getElementById(id);
 const urls = {};
 let last = null;
 // what this page received, for tests and bench/bench_console.py: images per channel, and per new
-// transition the delay from the cell's transition to this page (s, one machine's clock)
-window.consoleStats = { images: { live: 0, decision: 0 }, latencies: [] };
+// transition the delay from the cell's transition to this page (s, one machine's clock) and its
+// three parts: until the console's process read it, until the state was pushed, until this page had it
+window.consoleStats = { images: { live: 0, decision: 0 }, latencies: [], latencyParts: [] };
 let lastTransitionAt = 0;
 
 const fragment = new URLSearchParams(location.hash.slice(1));
@@ -29,7 +30,14 @@ function rows(table, items, cells, cls) {
 
 function render(s) {
   for (const t of s.transitions) {   // the first message's transitions happened before this page: not timed
-    if (t.at > lastTransitionAt) { if (last) window.consoleStats.latencies.push(Date.now() / 1000 - t.at); lastTransitionAt = t.at; }
+    if (t.at > lastTransitionAt) {
+      if (last) {
+        const now = Date.now() / 1000;
+        window.consoleStats.latencies.push(now - t.at);
+        window.consoleStats.latencyParts.push([t.seen - t.at, s.t - t.seen, now - s.t]);
+      }
+      lastTransitionAt = t.at;
+    }
   }
   last = s;
   $("state").textContent = s.state; $("state").dataset.state = s.state;
