@@ -20,9 +20,10 @@ not periods). Printed per condition over its periods pooled across runs: p50 / p
 error and its standard deviation (ms); the p99 and std against no console with a 95 % interval from
 a bootstrap over rounds (READING says why and how to read it); for the console, median over runs:
 the images per second the browser received and the server published, the delay from each transition
-of the cell to the page (JavaScript, same machine's clock), and how long the console's observer
-calls took on the runner's thread (all the console ever does there: the controls' bookkeeping and
-one non-blocking pipe write).
+of the cell to the page (JavaScript, same machine's clock) and, for the slowest, where it went
+(the console's process reading it, the wait for the push, the push to the page), and how long the
+console's observer calls took on the runner's thread (all the console ever does there: the
+controls' bookkeeping and one non-blocking pipe write).
 
     python bench/bench_console.py [--runs 10] [--warmup 1] [--out bench/reports/console.md]
     python bench/bench_console.py --screenshot bench/figures/console.png     # the README's picture
@@ -55,6 +56,7 @@ DIAGNOSTIC = ("console without a page",     # --conditions: the console attached
               "console + browser without the live camera")   # the page open, no scene shown (nothing rendered)
 PARTS = ["nut_g"]
 TARGET = 1.10                 # issue 17: the jitter with a console within 10 % of the run without
+QUIET_STEAL_PCT = 10.0        # a quiet round: the hypervisor took at most this share of the CPU in each of its runs
 BOOTSTRAP_DRAWS = 2000
 SETTLE_S = 3.0                # the page open and idle this long before Start (s)
 READING = """How to read it: the jitter is the servoJ period error of the streaming thread. A run's
@@ -65,7 +67,13 @@ rounds (the runs of one round ran back to back, under the same load; periods wit
 independent, its stalls come in bursts) 2000 times. The 10 % target is met where the interval's
 upper end is at most +10 %, missed where its lower end is above +10 %, and not decided where the
 interval spans +10 %: then only more rounds narrow it (its width shrinks about as one over the
-square root of the rounds; `--rounds FILE` keeps them, so later runs add to them). Live images and
+square root of the rounds; `--rounds FILE` keeps them, so later runs add to them). The same rows
+over the quiet rounds only (every run of the round with the hypervisor taking at most 10 % of the
+host's CPU time) say what the console does on a host that keeps its CPUs, as a cell's own PC
+without a hypervisor does: on this VM the stolen share swings from 0 to 50 % within minutes, in
+the runs without a console as much as in those with one, and it stalls the stream for tens of
+ms. Rounds run the conditions in an order rotated by one each round (the first 48 rounds of
+bench/reports/console_rounds.json, saved before, in the order listed). Live images and
 transition delays: the target is >= 2 images/s at the page (1280 x 720) and a transition on the
 page within 200 ms."""
 
@@ -162,10 +170,14 @@ def one_run(condition: str, tmp: Path, browser_as_root: bool = False) -> tuple[n
         if browser is not None:
             stats = browser.execute_script("return window.consoleStats")
             published = httpx.get(f"{console.url}api/state", timeout=10.0).json()["images"].get("live", {})
+            worst = int(np.argmax(stats["latencies"]))
+            read_s, push_s, page_s = stats["latencyParts"][worst]
             out.update(live_fps=(stats["images"]["live"] - before) / wall,
                        decision_images=float(stats["images"]["decision"]),
                        latency_p50_ms=1e3 * float(np.median(stats["latencies"])),
-                       latency_max_ms=1e3 * float(np.max(stats["latencies"])),
+                       latency_max_ms=1e3 * float(stats["latencies"][worst]),
+                       latency_worst_read_ms=1e3 * read_s, latency_worst_push_ms=1e3 * push_s,
+                       latency_worst_page_ms=1e3 * page_s,
                        live_published_fps=(published.get("seq", 0) - published0.get("seq", 0)) / wall)
     finally:
         if stalled is not None:
@@ -248,7 +260,7 @@ def _stats(err: np.ndarray) -> dict[str, float]:
 
 def jitter(runs: int, warmup: int, lines: list[str], browser_as_root: bool = False,
            conditions: tuple[str, ...] = CONDITIONS) -> tuple[dict, dict | None]:
-    """`warmup` rounds not counted, then `runs` rounds of the conditions, alternating; each run's
+    """`warmup` rounds not counted, then `runs` rounds of the conditions (`round_order`); each run's
     line is appended to `lines`. Returns per condition the period errors of each counted run
     ("errors", ms) and its console figures ("figures", with the share of the host's CPU time the
     hypervisor stole during the run), and the loopback loop's punctuality over all runs
@@ -259,7 +271,7 @@ def jitter(runs: int, warmup: int, lines: list[str], browser_as_root: bool = Fal
     rows: dict = {c: {"errors": [], "figures": []} for c in conditions}
     with tempfile.TemporaryDirectory() as tmp, launch_cell_controller(CellConfig()) as controller:
         for k in range(warmup + runs):
-            for condition in conditions:
+            for condition in round_order(conditions, k - warmup):
                 cpu = CpuTimes.read()
                 err, figures = one_run(condition, Path(tmp), browser_as_root)
                 shares = cpu_shares(cpu, CpuTimes.read())
@@ -273,6 +285,14 @@ def jitter(runs: int, warmup: int, lines: list[str], browser_as_root: bool = Fal
                     rows[condition]["errors"].append(err)
                     rows[condition]["figures"].append(figures)
     return rows, controller.timing()
+
+
+def round_order(conditions: tuple[str, ...], k: int) -> tuple[str, ...]:
+    """The order of the conditions in counted round `k` (negative: a warm-up round, in the given
+    order): rotated by one each round, so that no condition always runs first, after the same
+    one, or at the same point of the host's slower rhythms."""
+    shift = max(k, 0) % len(conditions)
+    return conditions[shift:] + conditions[:shift]
 
 
 def paired_bootstrap(errors: dict[str, list[np.ndarray]], metric: str, draws: int = BOOTSTRAP_DRAWS,
@@ -321,7 +341,7 @@ def report(rows: dict, timing: dict | None, runs: int, warmup: int, load: tuple[
     pooled = {c: _stats(np.concatenate(rows[c]["errors"])) for c in conditions}
     lines = [f"servoJ period error over one cycle of `sim --through-rtde --parts {','.join(PARTS)}` (a setpoint every "
              f"{SERVO_PERIODS} periods of the 500 Hz controller): "
-             f"{runs} rounds of the {len(conditions)} conditions, alternating"
+             f"{runs} rounds of the {len(conditions)} conditions, alternating (rotated each round)"
              + (f" ({saved} of them saved by earlier runs, --rounds)" if saved else "")
              + f", after {warmup} warm-up round(s) not counted; "
              f"periods pooled over a condition's runs; load average {load[0]:.1f} at the start, {load[1]:.1f} at "
@@ -335,15 +355,14 @@ def report(rows: dict, timing: dict | None, runs: int, warmup: int, load: tuple[
                        ("max", "period error max (ms)"), ("std", "period error std (ms)"), ("n", "periods")):
         lines.append(f"| {label} | " + " | ".join(f"{pooled[c][key]:.3f}" if key != "n" else f"{pooled[c][key]:.0f}"
                                                     for c in conditions) + " |")
-    for metric in ("p99", "std"):
-        ci = paired_bootstrap({c: rows[c]["errors"] for c in conditions}, metric)
-        lines.append(f"| {metric} vs no console (95 % interval) | " + " | ".join(
-            f"{100 * (r - 1):+.1f} % ({100 * (lo - 1):+.1f} .. {100 * (hi - 1):+.1f} %)" for r, lo, hi in
-            (ci[c] for c in conditions)) + " |")
-        lines.append(f"| {metric}: the 10 % target | - | " + " | ".join(verdict(*ci[c][1:]) for c in conditions[1:])
-                     + " |")
-        lines.append(f"| {metric}: rounds for a +/-10 % interval (estimate) | - | " + " | ".join(
-            f"{rounds_for(runs, *ci[c][1:])}" for c in conditions[1:]) + " |")
+    lines += _interval_rows(rows, "")
+    quiet = quiet_rounds(rows)
+    if len(quiet) >= 2:
+        lines += _interval_rows({c: {k: [v[i] for i in quiet] for k, v in rows[c].items()} for c in conditions},
+                                f", quiet rounds only ({len(quiet)} of {runs})")
+    else:
+        lines.append(f"| quiet rounds (every run's host steal at most {QUIET_STEAL_PCT:g} %) | {len(quiet)} of {runs}: "
+                     "too few for an interval |" + " - |" * (len(conditions) - 1))
     per_run = {c: [_stats(e)["p99"] for e in rows[c]["errors"]] for c in conditions}
     lines.append("| p99 of single runs, min .. max (ms) | " + " | ".join(
         f"{min(per_run[c]):.2f} .. {max(per_run[c]):.2f}" for c in conditions) + " |")
@@ -368,7 +387,44 @@ def report(rows: dict, timing: dict | None, runs: int, warmup: int, load: tuple[
             digits = 2 if key.endswith("_cpu") else 1
             cells.append(f"{np.median(values):.{digits}f} (worst {worst:.{digits}f})")
         lines.append(f"| {label}, median over runs | " + " | ".join(cells) + " |")
+    lines.append("| the slowest transition of all runs: console's process read it + push waited + to the page (ms) | "
+                 + " | ".join(_slowest_transition(rows[c]["figures"]) for c in conditions) + " |")
     return "\n".join(lines)
+
+
+def quiet_rounds(rows: dict) -> list[int]:
+    """The rounds (indexes) in which the hypervisor took at most QUIET_STEAL_PCT % of the host's CPU
+    time in every condition's run (a round without that figure is not one)."""
+    figures = [rows[c]["figures"] for c in rows]
+    return [i for i in range(len(figures[0]))
+            if all(f[i].get("host_steal_pct", np.inf) <= QUIET_STEAL_PCT for f in figures)]
+
+
+def _interval_rows(rows: dict, which: str) -> list[str]:
+    """The table's rows of the p99 and std against no console, with their intervals and verdicts,
+    over `rows`' rounds (`which`: how they were chosen, for the row's label)."""
+    conditions, runs, lines = tuple(rows), len(rows["no console"]["errors"]), []
+    for metric in ("p99", "std"):
+        ci = paired_bootstrap({c: rows[c]["errors"] for c in conditions}, metric)
+        lines.append(f"| {metric} vs no console (95 % interval){which} | " + " | ".join(
+            f"{100 * (r - 1):+.1f} % ({100 * (lo - 1):+.1f} .. {100 * (hi - 1):+.1f} %)" for r, lo, hi in
+            (ci[c] for c in conditions)) + " |")
+        lines.append(f"| {metric}: the 10 % target{which} | - | "
+                     + " | ".join(verdict(*ci[c][1:]) for c in conditions[1:]) + " |")
+        lines.append(f"| {metric}: rounds for a +/-10 % interval (estimate){which} | - | " + " | ".join(
+            f"{rounds_for(runs, *ci[c][1:])}" for c in conditions[1:]) + " |")
+    return lines
+
+
+def _slowest_transition(figures: list[dict]) -> str:
+    """'total = read + push + page' (ms) of the slowest transition over a condition's runs, '-' where
+    no run timed its parts (no browser, or rounds saved before the parts were measured)."""
+    timed = [f for f in figures if "latency_worst_read_ms" in f]
+    if not timed:
+        return "-"
+    f = max(timed, key=lambda f: f["latency_max_ms"])
+    return (f"{f['latency_max_ms']:.0f} = {f['latency_worst_read_ms']:.0f} + {f['latency_worst_push_ms']:.0f} + "
+            f"{f['latency_worst_page_ms']:.0f}")
 
 
 def screenshot(path: Path) -> None:

@@ -65,3 +65,19 @@ def test_a_corrupt_rounds_file_is_refused_before_measuring_and_left_alone(tmp_pa
     with pytest.raises(SystemExit, match="is not valid JSON"):
         bench_console.load_saved_rounds(path, ("no console", "console + browser"))
     assert path.read_text() == '{"no console": {"errors": [[0.1, 0.2'
+
+
+def test_each_condition_runs_first_once_every_three_rounds_and_warm_up_keeps_the_given_order():
+    conditions = ("no console", "console + browser", "console + browser + stalled client")
+    orders = [bench_console.round_order(conditions, k) for k in range(6)]
+    assert [o[0] for o in orders[:3]] == list(conditions) and orders[3:] == orders[:3]
+    assert all(sorted(o) == sorted(conditions) for o in orders)
+    assert bench_console.round_order(conditions, -1) == conditions
+
+
+def test_a_quiet_round_is_one_whose_every_run_had_little_stolen_time():
+    steal = [(1.0, 2.0), (1.0, 30.0), (11.0, 0.0), (10.0, 10.0), (None, 1.0)]   # per round: each condition's run
+    rows = {c: {"errors": [np.zeros(3)] * len(steal),
+                "figures": [{} if s[j] is None else {"host_steal_pct": s[j]} for s in steal]}
+            for j, c in enumerate(("no console", "console + browser"))}
+    assert bench_console.quiet_rounds(rows) == [0, 3]
