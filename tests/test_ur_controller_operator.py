@@ -59,16 +59,24 @@ def wait_for(predicate, timeout_s: float, period_s: float = 0.01) -> bool:
 
 @contextmanager
 def connected(controller):
-    controller()
+    """The real client's receive and control interfaces on the (re)launched controller. A test that
+    fails midway can leave the controller e-stopped, powered off or in Local control, where the
+    next test's control interface cannot start its script: the controller is then stopped, and
+    the next test gets a fresh one instead of failing as well."""
+    proc = controller()
     r = rtde_receive.RTDEReceiveInterface(HOST)
     c = rtde_control.RTDEControlInterface(HOST, frequency=500.0, flags=FLAGS)
+    passed = False
     try:
         yield r, c
+        passed = True
     finally:
         if c.isConnected() and c.isProgramRunning():
             c.stopScript()
         c.disconnect()
         r.disconnect()
+        if not passed:
+            proc.stop()
 
 
 def servo_hold(c, q, n: int = 1) -> list[bool]:
@@ -134,7 +142,8 @@ def test_emergency_stop_powers_off_and_needs_power_on_brake_release_and_a_new_pr
         assert wait_for(r.isEmergencyStopped, 1.0)
         assert r.getSafetyMode() == 7
         assert wait_for(lambda: r.getRobotMode() == POWER_OFF, 2.0)
-        assert r.getRuntimeState() == STOPPED and not c.isProgramRunning()   # the script ended
+        # the script ended; the control interface reads it from its own RTDE stream, a package or more later
+        assert wait_for(lambda: r.getRuntimeState() == STOPPED and not c.isProgramRunning(), 0.5)
         q_stop = np.array(r.getActualQ())
         assert 0.02 < q_stop[0] - q0[0] < 0.6                 # braked short of the goal
         assert not any(servo_hold(c, q_stop, 3))
@@ -211,7 +220,7 @@ def test_watchdog_stops_the_program_when_not_kicked(controller):
         assert c.isProgramRunning()
         time.sleep(0.3)                                        # > 1/10 Hz without an input
         assert wait_for(lambda: r.getRuntimeState() == STOPPED, 1.0)
-        assert "watchdog" in dashboard("sim fault") and not c.isProgramRunning()
+        assert "watchdog" in dashboard("sim fault") and wait_for(lambda: not c.isProgramRunning(), 0.5)
 
 
 def test_freedrive_mode_round_trip(controller):
