@@ -83,18 +83,25 @@ def _close_control(c) -> None:
 
 @contextmanager
 def connected(controller, control: bool = True):
-    """Receive (and control) interfaces of the real client, always disconnected afterwards."""
+    """Receive (and control) interfaces of the real client, always disconnected afterwards. A test
+    that fails midway can leave the controller protective-stopped or its program paused, where the
+    next test's control interface cannot start its script: the controller is then stopped, and the
+    next test gets a fresh one (`ensure`) instead of failing as well."""
     controller.ensure()
     r = rtde_receive.RTDEReceiveInterface(HOST)
     c = None
+    passed = False
     try:
         if control:
             c = rtde_control.RTDEControlInterface(HOST, frequency=500.0, flags=FLAGS)
         yield r, c
+        passed = True
     finally:
         if c is not None:
             _close_control(c)
         r.disconnect()
+        if not passed:
+            controller.stop()
 
 
 def wait_for(predicate, timeout_s: float, period_s: float = 0.01) -> bool:
@@ -104,6 +111,14 @@ def wait_for(predicate, timeout_s: float, period_s: float = 0.01) -> bool:
             return True
         time.sleep(period_s)
     return bool(predicate())
+
+
+def program_ended(c) -> bool:
+    """The control interface `c` sees its program no longer running, within 0.5 s: it reads the
+    robot status from its own RTDE stream (ur_rtde's isProgramRunning reads robot_status_bits of
+    the control interface's robot_state_), a package or more after the receive interface saw the
+    stop, so checking it at once races that stream."""
+    return wait_for(lambda: not c.isProgramRunning(), 0.5)
 
 
 def dashboard(*commands: str) -> list[str]:
@@ -303,7 +318,7 @@ def test_protective_stop_mid_move_holds_until_unlock_and_reupload(controller):
         assert c.isJointsWithinSafetyLimits(q0.tolist()) is False   # refused: the robot is stopped
         assert r.getSafetyMode() == 3 and r.getSafetyStatusBits() & (1 << 2)
         assert "PROTECTIVE_STOP" in dashboard("safetymode")[1]
-        assert not c.isProgramRunning()
+        assert program_ended(c)
         # PolyScope 5 pauses the program on a protective stop (it does not end it)
         assert r.getRuntimeState() == 4 and "PAUSED" in dashboard("programstate")[1]
         time.sleep(0.3)                                     # braked to rest short of the goal
@@ -427,7 +442,7 @@ def test_dashboard_fault_injection_is_a_protective_stop(controller):
         assert dashboard("sim protective stop injected by the test")[1].startswith("Protective stop")
         assert wait_for(r.isProtectiveStopped, 1.0)
         assert "injected by the test" in dashboard("sim fault")[1]
-        assert not c.isProgramRunning()
+        assert program_ended(c)
         time.sleep(PSTOP_HOLD_S)
         recover(r, c)
         assert c.moveJ(HOME_Q.tolist(), 1.0, 1.4)
@@ -439,7 +454,7 @@ def test_protective_stop_pauses_the_program_and_play_resumes_it(controller):
     with connected(controller) as (r, c):
         assert dashboard("sim protective stop paused by the test")[1].startswith("Protective stop")
         assert wait_for(r.isProtectiveStopped, 1.0)
-        assert r.getRuntimeState() == 4 and not c.isProgramRunning()
+        assert r.getRuntimeState() == 4 and program_ended(c)
         assert dashboard("play")[1].startswith("Failed")             # refused while stopped
         time.sleep(PSTOP_HOLD_S)
         assert "releasing" in dashboard("unlock protective stop")[1]
