@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import base64
+import contextlib
 import json
 import os
 import resource
@@ -40,7 +41,9 @@ import sys
 import tempfile
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, Callable
 
 import numpy as np
 
@@ -88,26 +91,47 @@ def _period_errors_ms(calls: list[tuple[float, float]], threads: list, dt: float
     """|period - dt| (ms) between consecutive servoJ starts of one plan: two calls made by one
     stream thread (`_Timed.threads`; each plan streams from its own). The pause between two plans
     is not a period, however short."""
+    begin, end = period_spans(calls, threads)
+    return np.abs(end - begin - dt) * 1e3
+
+
+def period_spans(calls: list[tuple[float, float]], threads: list) -> tuple[np.ndarray, np.ndarray]:
+    """(begin, end) perf_counter s of each period: the starts of two consecutive servoJ calls made
+    by one stream thread (`_period_errors_ms`)."""
     starts = np.array([a for a, _ in calls])
     same_plan = np.array([a is b for a, b in zip(threads[:-1], threads[1:])], dtype=bool)
-    return np.abs(np.diff(starts)[same_plan] - dt) * 1e3
+    return starts[:-1][same_plan], starts[1:][same_plan]
 
 
-def _timed(observe, durations: list[tuple[float, float]]):
+def _timed(observe, durations: list[tuple[float, float, float]]):
     """`observe` (a runner observer) timing each call on the runner's thread into `durations`:
-    (wall, this thread's CPU) s; wall far over CPU is time spent waiting (for the interpreter lock
-    or a core)."""
+    (wall, this thread's CPU, start perf_counter) s; wall far over CPU is time spent waiting (for
+    the interpreter lock or a core)."""
     def timed(kind: str, payload: dict) -> None:
         t, c = time.perf_counter(), time.thread_time()
         observe(kind, payload)
-        durations.append((time.perf_counter() - t, time.thread_time() - c))
+        durations.append((time.perf_counter() - t, time.thread_time() - c, t))
     return timed
 
 
-def one_run(condition: str, tmp: Path, browser_as_root: bool = False) -> tuple[np.ndarray, dict]:
+@dataclass
+class RunProbe:
+    """What a `during` context of one_run sees of its run: the console and the browser (None
+    without), the arm (motion.ur_rtde_arm.UrRtdeArm), the servoJ timers (`_Timed`, one once the
+    cycle has connected) and the console's observer calls (`_timed`: wall, CPU, start s)."""
+    console: Any
+    browser: Any
+    arm: Any
+    timers: list
+    hooks: list[tuple[float, float, float]]
+
+
+def one_run(condition: str, tmp: Path, browser_as_root: bool = False,
+            during: Callable[[RunProbe], Any] | None = None) -> tuple[np.ndarray, dict]:
     """One cycle through the loopback controller in `condition`: its servoJ period errors (ms) and
     the console's figures (empty without one). The browser runs as a user's would (without the
-    capability to raise its priority) unless `browser_as_root`."""
+    capability to raise its priority) unless `browser_as_root`. `during(RunProbe)`, where given,
+    makes the context manager the cycle runs in (bench_console_turns.py)."""
     import httpx
 
     from cell.artifacts import load_recognizer
@@ -135,7 +159,7 @@ def one_run(condition: str, tmp: Path, browser_as_root: bool = False) -> tuple[n
     children0 = _children_cpu_s()
     console = browser = stalled = None
     out: dict = {}
-    hook_s: list[tuple[float, float]] = []
+    hook_s: list[tuple[float, float, float]] = []
     try:
         if condition != "no console":
             console = Console(port=0).start()
@@ -158,15 +182,17 @@ def one_run(condition: str, tmp: Path, browser_as_root: bool = False) -> tuple[n
                 threading.Timer(0.5, httpx.post, (f"{console.url}api/control/start",), {"json": {}}).start()
         else:
             t0 = time.monotonic()
-        summary = runner.run()
+        probe = RunProbe(console, browser, arm, timers, hook_s)
+        with during(probe) if during is not None else contextlib.nullcontext():
+            summary = runner.run()
         wall = time.monotonic() - t0
         if summary["final_state"] != "DONE":
             raise RuntimeError(f"{condition}: the run ended {summary['final_state']}: {summary['faults']}")
         err = _period_errors_ms(timers[0].calls, timers[0].threads, _setpoint_period_s(arm))
         if console is not None:
-            out.update(hook_p99_us=1e6 * float(np.percentile([w for w, _ in hook_s], 99)),
-                       hook_max_us=1e6 * float(max(w for w, _ in hook_s)),
-                       hook_cpu_p99_us=1e6 * float(np.percentile([c for _, c in hook_s], 99)))
+            out.update(hook_p99_us=1e6 * float(np.percentile([w for w, _, _ in hook_s], 99)),
+                       hook_max_us=1e6 * float(max(w for w, _, _ in hook_s)),
+                       hook_cpu_p99_us=1e6 * float(np.percentile([c for _, c, _ in hook_s], 99)))
         if browser is not None:
             stats = browser.execute_script("return window.consoleStats")
             published = httpx.get(f"{console.url}api/state", timeout=10.0).json()["images"].get("live", {})
@@ -235,7 +261,7 @@ def load_saved_rounds(path: Path, conditions: tuple[str, ...]) -> dict:
         raise SystemExit(f"--rounds {path} is not valid JSON ({err}); pass another file, or restore it from git")
     if set(saved) != set(conditions):
         raise SystemExit(f"--rounds {path} holds rounds of the conditions {sorted(saved)}, not {sorted(conditions)}; "
-                         "pass --conditions to match it or another --rounds file")
+                         "pass another --rounds file (bench_console.py: or --conditions to match it)")
     return saved
 
 
@@ -296,20 +322,20 @@ def round_order(conditions: tuple[str, ...], k: int) -> tuple[str, ...]:
 
 
 def paired_bootstrap(errors: dict[str, list[np.ndarray]], metric: str, draws: int = BOOTSTRAP_DRAWS,
-                     seed: int = 17) -> dict[str, tuple[float, float, float]]:
+                     seed: int = 17, base: str = "no console") -> dict[str, tuple[float, float, float]]:
     """Per condition: the ratio of `metric` ("p99" or "std") of its pooled period errors to the
-    pooled no-console one, and its 95 % interval, resampling whole rounds with replacement (a
+    pooled `base` condition's, and its 95 % interval, resampling whole rounds with replacement (a
     round's runs share the machine's state then, and periods within a run are not independent:
     its stalls come in bursts). Returns condition -> (ratio, low, high)."""
     rng = np.random.default_rng(seed)
-    n = len(errors["no console"])
+    n = len(errors[base])
     stat = (lambda e: float(np.percentile(e, 99))) if metric == "p99" else (lambda e: float(np.std(e)))
     picks = [rng.integers(0, n, n) for _ in range(draws)]
-    base = [stat(np.concatenate([errors["no console"][i] for i in p])) for p in picks]
+    base_boot = [stat(np.concatenate([errors[base][i] for i in p])) for p in picks]
     out = {}
     for c in errors:
-        ratio = stat(np.concatenate(errors[c])) / stat(np.concatenate(errors["no console"]))
-        boot = np.array([stat(np.concatenate([errors[c][i] for i in p])) / b for p, b in zip(picks, base)])
+        ratio = stat(np.concatenate(errors[c])) / stat(np.concatenate(errors[base]))
+        boot = np.array([stat(np.concatenate([errors[c][i] for i in p])) / b for p, b in zip(picks, base_boot)])
         lo, hi = np.percentile(boot, [2.5, 97.5])
         out[c] = (ratio, float(lo), float(hi))
     return out

@@ -55,7 +55,7 @@ def test_saved_rounds_are_pooled_with_a_new_run_and_written_back(tmp_path):
 def test_saved_rounds_of_other_conditions_are_refused_before_measuring(tmp_path):
     path = tmp_path / "rounds.json"
     _merge(_rows(1, 2), path)
-    with pytest.raises(SystemExit, match="pass --conditions to match it"):
+    with pytest.raises(SystemExit, match="pass another --rounds file .bench_console.py: or --conditions to match it."):
         bench_console.load_saved_rounds(path, ("no console", "console without a page"))
 
 
