@@ -38,7 +38,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_console import (RunProbe, _period_errors_ms, _setpoint_period_s, _stats, load_saved_rounds,  # noqa: E402
                            merge_saved_rounds, one_run, paired_bootstrap, period_spans, verdict)
-from host_cpu import CpuTimes, cpu_shares  # noqa: E402
+from host_cpu import CpuTimes, cpu_shares, process_stat  # noqa: E402
 
 TURN_S = 0.5
 HALVES = ("frozen", "running")
@@ -51,10 +51,9 @@ def process_tree(roots: list[int]) -> list[int]:
         if not entry.isdigit():
             continue
         try:
-            stat = Path(f"/proc/{entry}/stat").read_text()
+            ppid = int(process_stat(int(entry))[1])
         except OSError:                          # ended while we looked
             continue
-        ppid = int(stat.rsplit(")", 1)[1].split()[1])
         children.setdefault(ppid, []).append(int(entry))
     out, todo = [], list(roots)
     while todo:

@@ -22,12 +22,13 @@ import time
 
 import numpy as np
 
+from host_cpu import process_stat
+
 HOST = "127.0.0.1"
 
 
 def _cpu_seconds(pid: int) -> float:
-    with open(f"/proc/{pid}/stat") as f:
-        fields = f.read().rsplit(")", 1)[1].split()
+    fields = process_stat(pid)
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 

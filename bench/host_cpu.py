@@ -1,12 +1,22 @@
 """The host's CPU time while a benchmark ran, from Linux's /proc/stat: the shares of all CPU time
 that were busy, idle, and stolen. Steal is time the hypervisor gave this virtual machine's CPUs
 to other guests; a real-time loop inside the VM is delayed by it whatever its priority, so a
-benchmark of the loopback controller prints it beside its results."""
+benchmark of the loopback controller prints it beside its results. Also one process's own
+/proc/PID/stat fields (`process_stat`)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 PROC_STAT = "/proc/stat"
+
+
+def process_stat(pid: int) -> list[str]:
+    """The fields of /proc/`pid`/stat after the command name, so that [0] is the state (R, S, T,
+    Z ...), [1] the parent's pid, [11] and [12] the user and system CPU time (clock ticks): proc(5)'s
+    fields 3 onwards. The name, in parentheses, may itself hold spaces and parentheses. Raises
+    OSError when there is no such process."""
+    with open(f"/proc/{pid}/stat") as f:
+        return f.read().rsplit(")", 1)[1].split()
 
 
 @dataclass(frozen=True)

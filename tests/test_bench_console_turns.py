@@ -13,6 +13,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 
 import bench_console_turns as turns  # noqa: E402
+from host_cpu import process_stat  # noqa: E402
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc, signals processes")
 
@@ -26,7 +27,7 @@ def test_a_period_counts_for_its_turn_and_one_across_a_change_or_outside_the_tur
 
 
 def _state(pid: int) -> str:
-    return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    return process_stat(pid)[0]
 
 
 def _wait_state(pid: int, wanted: set[str], timeout_s: float = 2.0) -> str:

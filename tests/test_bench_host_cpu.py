@@ -29,3 +29,25 @@ def test_no_reading_no_shares(tmp_path):
     assert cpu_shares(None, same) is None and cpu_shares(same, same) is None
     if Path("/proc/stat").exists():
         assert CpuTimes.read() is not None
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="no /proc (not Linux)")
+def test_a_process_s_stat_fields_are_read_past_a_name_with_spaces_and_parentheses(tmp_path):
+    import os
+    import shutil
+    import subprocess
+
+    from host_cpu import process_stat
+
+    odd = tmp_path / "sl) (ee p"                     # the kernel keeps it whole as the command name
+    shutil.copy(shutil.which("sleep"), odd)
+    child = subprocess.Popen([str(odd), "30"])
+    try:
+        fields = process_stat(child.pid)
+        assert fields[0] in {"R", "S"} and int(fields[1]) == os.getpid()
+        assert int(fields[11]) >= 0 and int(fields[12]) >= 0
+    finally:
+        child.kill()
+        child.wait()
+    with pytest.raises(OSError):
+        process_stat(child.pid)                      # reaped: no such process
