@@ -33,6 +33,7 @@ from __future__ import annotations
 import argparse
 import base64
 import contextlib
+import importlib.util
 import json
 import os
 import resource
@@ -79,6 +80,22 @@ ms. Rounds run the conditions in an order rotated by one each round (the first 4
 bench/reports/console_rounds.json, saved before, in the order listed). Live images and
 transition delays: the target is >= 2 images/s at the page (1280 x 720) and a transition on the
 page within 200 ms."""
+
+
+def require_bench_tools(browser: bool) -> None:
+    """Exit with the fix, before the controller starts, when a console bench cannot run here: it
+    needs httpx and, with a `browser`, selenium (the dev extra) and Debian's chromium."""
+    from cell.console.browser import BrowserMissing, require_chromium
+
+    missing = [m for m in ("httpx",) + (("selenium",) if browser else ()) if importlib.util.find_spec(m) is None]
+    if missing:
+        raise SystemExit(f"{', '.join(missing)} not installed: the console benches need the dev extra "
+                         "(pip install -e '.[dev]')")
+    if browser:
+        try:
+            require_chromium()
+        except BrowserMissing as err:
+            raise SystemExit(str(err)) from None
 
 
 def _setpoint_period_s(arm) -> float:
@@ -499,6 +516,7 @@ def main() -> None:
     ap.add_argument("--screenshot", type=Path, default=None, help="only save the page's screenshot here")
     args = ap.parse_args()
     if args.screenshot is not None:
+        require_bench_tools(browser=True)
         screenshot(args.screenshot)
         return
     if args.runs < 2:
@@ -508,6 +526,7 @@ def main() -> None:
     if unknown or conditions[0] != "no console":
         ap.error(f"--conditions: 'no console' first, then of {', '.join(CONDITIONS[1:] + DIAGNOSTIC)}; "
                  f"got {args.conditions!r}")
+    require_bench_tools(browser=any("browser" in c for c in conditions))
     saved = load_saved_rounds(args.rounds, conditions) if args.rounds is not None else {}
     lines: list[str] = []
     load0 = os.getloadavg()[0]

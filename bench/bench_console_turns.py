@@ -37,7 +37,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_console import (RunProbe, _period_errors_ms, _setpoint_period_s, _stats, load_saved_rounds,  # noqa: E402
-                           merge_saved_rounds, one_run, paired_bootstrap, period_spans, verdict)
+                           merge_saved_rounds, one_run, paired_bootstrap, period_spans, require_bench_tools,
+                           verdict)
 from host_cpu import CpuTimes, cpu_shares, process_stat  # noqa: E402
 
 TURN_S = 0.5
@@ -223,6 +224,7 @@ def main() -> None:
     if not 0.05 <= args.turn_s <= 5.0:
         ap.error(f"--turn-s {args.turn_s:g}: take 0.05 .. 5 s (a cycle streams for about 11 s; a turn shorter "
                  "than a few 12 ms periods leaves most of them across a change)")
+    require_bench_tools(browser=True)
     saved = load_saved_rounds(args.rounds, HALVES) if args.rounds is not None else {}
     lines: list[str] = []
     rows = measure(args.runs, args.warmup, args.turn_s, args.seed, lines)

@@ -81,3 +81,20 @@ def test_a_quiet_round_is_one_whose_every_run_had_little_stolen_time():
                 "figures": [{} if s[j] is None else {"host_steal_pct": s[j]} for s in steal]}
             for j, c in enumerate(("no console", "console + browser"))}
     assert bench_console.quiet_rounds(rows) == [0, 3]
+
+
+def test_the_console_benches_refuse_to_start_without_their_dev_tools_and_say_how_to_get_them(monkeypatch):
+    import importlib.util
+
+    import cell.console.browser as browser
+
+    real_find_spec = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: None if name == "selenium" else real_find_spec(name, *a))
+    with pytest.raises(SystemExit, match=r"^selenium not installed: .*pip install -e '\.\[dev\]'"):
+        bench_console.require_bench_tools(browser=True)
+    bench_console.require_bench_tools(browser=False)              # without a browser selenium is not needed
+    monkeypatch.setattr(importlib.util, "find_spec", real_find_spec)
+    monkeypatch.setattr(browser, "CHROMEDRIVER", "/nonexistent/chromedriver")
+    with pytest.raises(SystemExit, match="chromedriver not found: apt-get install -y chromium chromium-driver"):
+        bench_console.require_bench_tools(browser=True)

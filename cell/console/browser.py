@@ -16,6 +16,14 @@ class BrowserMissing(RuntimeError):
     """chromium or chromedriver is not installed."""
 
 
+def require_chromium() -> None:
+    """Raise BrowserMissing, with the fix, unless Debian's chromium and chromedriver are installed."""
+    missing = [p for p in (CHROMIUM, CHROMEDRIVER) if shutil.which(p) is None]
+    if missing:
+        raise BrowserMissing(f"{', '.join(missing)} not found: apt-get install -y chromium chromium-driver "
+                             "(.ci/run installs them before the tests)")
+
+
 def headless_chromium(user_data_dir: Path, window: tuple[int, int] = (1600, 1100), raise_priority: bool = True):
     """A selenium Chrome driver on Debian's chromium and its chromedriver (never a downloaded one),
     with a fresh profile in `user_data_dir` and a window of `window` (w, h) px.
@@ -23,10 +31,7 @@ def headless_chromium(user_data_dir: Path, window: tuple[int, int] = (1600, 1100
     Chromium run by root raises its compositor and IO threads to nice -8 (above everything else
     at 0, a cell's streaming thread included); a user's browser cannot. `raise_priority=False`
     runs it as a user's would: without the capability to raise its priority (setpriv)."""
-    missing = [p for p in (CHROMIUM, CHROMEDRIVER) if shutil.which(p) is None]
-    if missing:
-        raise BrowserMissing(f"{', '.join(missing)} not found: apt-get install -y chromium chromium-driver "
-                             "(.ci/run installs them before the tests)")
+    require_chromium()
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
 
