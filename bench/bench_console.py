@@ -73,10 +73,12 @@ upper end is at most +10 %, missed where its lower end is above +10 %, and not d
 interval spans +10 %: then only more rounds narrow it (its width shrinks about as one over the
 square root of the rounds; `--rounds FILE` keeps them, so later runs add to them). The same rows
 over the quiet rounds only (every run of the round with the hypervisor taking at most 10 % of the
-host's CPU time) say what the console does on a host that keeps its CPUs, as a cell's own PC
+host's CPU time during its cycle; over the whole run, the console's start included, in rounds saved
+before the cycle's own share was measured) say what the console does on a host that keeps its CPUs, as a cell's own PC
 without a hypervisor does: on this VM the stolen share swings from 0 to 50 % within minutes, in
 the runs without a console as much as in those with one, and it stalls the stream for tens of
-ms. Rounds run the conditions in an order rotated by one each round (the first 48 rounds of
+ms. The rows per motion (the plans streamed in HOVER, DROP, RETURN_HOME) split each run's periods by
+the state the runner was in when the plan began, where every run recorded it. Rounds run the conditions in an order rotated by one each round (the first 48 rounds of
 bench/reports/console_rounds.json, saved before, in the order listed). Live images and
 transition delays: the target is >= 2 images/s at the page (1280 x 720) and a transition on the
 page within 200 ms."""
@@ -118,6 +120,33 @@ def period_spans(calls: list[tuple[float, float]], threads: list) -> tuple[np.nd
     starts = np.array([a for a, _ in calls])
     same_plan = np.array([a is b for a, b in zip(threads[:-1], threads[1:])], dtype=bool)
     return starts[:-1][same_plan], starts[1:][same_plan]
+
+
+def plan_motions(calls: list[tuple[float, float]], threads: list, states: list[tuple[str, float]]) -> list[list]:
+    """Per plan streamed, in order: [the runner's state when its first servoJ started (`states`:
+    (name, perf_counter s) of each transition), its periods]; the periods of `period_spans`, in
+    the same order, split by plan."""
+    names, times = [n for n, _ in states], np.array([t for _, t in states])
+    out: list[list] = []
+    for k, (start, _) in enumerate(calls):
+        if k == 0 or threads[k] is not threads[k - 1]:
+            at = int(np.searchsorted(times, start, side="right")) - 1
+            out.append([names[at] if at >= 0 else "?", 0])
+        else:
+            out[-1][1] += 1
+    return out
+
+
+def errors_by_motion(errors: np.ndarray, motions: list[list]) -> dict[str, np.ndarray]:
+    """A run's period errors (`period_spans` order) per motion (`plan_motions`; plans streamed in
+    the same state pooled)."""
+    bounds = np.cumsum([0] + [n for _, n in motions])
+    if bounds[-1] != errors.size:
+        raise ValueError(f"{errors.size} period errors for plans of {bounds[-1]} periods")
+    out: dict[str, list[np.ndarray]] = {}
+    for (name, _), a, b in zip(motions, bounds[:-1], bounds[1:]):
+        out.setdefault(name, []).append(errors[a:b])
+    return {name: np.concatenate(parts) for name, parts in out.items()}
 
 
 def _timed(observe, durations: list[tuple[float, float, float]]):
@@ -166,9 +195,13 @@ def one_run(condition: str, tmp: Path, browser_as_root: bool = False,
     devices, arm, _ = rtde_devices(scene, config, load_recognizer(config.inventory_dir), TRUE_T_FLANGE_CAM, seed=7)
     runner = CellRunner(devices, config, RunRecorder(new_run_dir(tmp, "bench")), log=lambda _m: None)
     timers: list[_Timed] = []
+    states: list[tuple[str, float]] = []
 
     def time_servoj(kind: str, payload: dict) -> None:       # connected in INIT: wrap the interface once
-        if kind == "state" and payload["previous"] == "INIT":
+        if kind != "state":
+            return
+        states.append((payload["state"], time.perf_counter()))
+        if payload["previous"] == "INIT":
             timers.append(_Timed(arm._control))
             arm._control = timers[-1]
 
@@ -200,12 +233,17 @@ def one_run(condition: str, tmp: Path, browser_as_root: bool = False,
         else:
             t0 = time.monotonic()
         probe = RunProbe(console, browser, arm, timers, hook_s)
+        cycle_cpu = CpuTimes.read()
         with during(probe) if during is not None else contextlib.nullcontext():
             summary = runner.run()
+        cycle_shares = cpu_shares(cycle_cpu, CpuTimes.read())
         wall = time.monotonic() - t0
         if summary["final_state"] != "DONE":
             raise RuntimeError(f"{condition}: the run ended {summary['final_state']}: {summary['faults']}")
         err = _period_errors_ms(timers[0].calls, timers[0].threads, _setpoint_period_s(arm))
+        out["motions"] = plan_motions(timers[0].calls, timers[0].threads, states)
+        if cycle_shares is not None:
+            out["cycle_steal_pct"] = 100.0 * cycle_shares["steal"]
         if console is not None:
             out.update(hook_p99_us=1e6 * float(np.percentile([w for w, _, _ in hook_s], 99)),
                        hook_max_us=1e6 * float(max(w for w, _, _ in hook_s)),
@@ -322,7 +360,8 @@ def jitter(runs: int, warmup: int, lines: list[str], browser_as_root: bool = Fal
                     figures["host_steal_pct"] = 100.0 * shares["steal"]
                 label = f"warm-up {k + 1}/{warmup}" if k < warmup else f"run {k - warmup + 1}/{runs}"
                 stats = dict(_stats(err), **figures)
-                lines.append(f"{label} {condition}: " + ", ".join(f"{key} {v:.3f}" for key, v in stats.items()))
+                lines.append(f"{label} {condition}: " + ", ".join(f"{key} {v:.3f}" for key, v in stats.items()
+                                                                    if isinstance(v, float)))
                 print(lines[-1], flush=True)
                 if k >= warmup:
                     rows[condition]["errors"].append(err)
@@ -406,6 +445,7 @@ def report(rows: dict, timing: dict | None, runs: int, warmup: int, load: tuple[
     else:
         lines.append(f"| quiet rounds (every run's host steal at most {QUIET_STEAL_PCT:g} %) | {len(quiet)} of {runs}: "
                      "too few for an interval |" + " - |" * (len(conditions) - 1))
+    lines += _motion_rows(rows)
     per_run = {c: [_stats(e)["p99"] for e in rows[c]["errors"]] for c in conditions}
     lines.append("| p99 of single runs, min .. max (ms) | " + " | ".join(
         f"{min(per_run[c]):.2f} .. {max(per_run[c]):.2f}" for c in conditions) + " |")
@@ -419,7 +459,8 @@ def report(rows: dict, timing: dict | None, runs: int, warmup: int, load: tuple[
                        ("hook_cpu_p99_us", "... their CPU time on that thread p99 (us)"),
                        ("console_cpu", "CPU of the console's process and its render process (cores, start included)"),
                        ("browser_cpu", "CPU of the browser (chromedriver and what it waited for; cores)"),
-                       ("host_steal_pct", "host CPU time stolen by the hypervisor (%)")):
+                       ("host_steal_pct", "host CPU time stolen by the hypervisor (%)"),
+                       ("cycle_steal_pct", "... over the cycle alone (%)")):
         cells = []
         for c in conditions:
             values = [f[key] for f in rows[c]["figures"] if key in f]
@@ -437,10 +478,37 @@ def report(rows: dict, timing: dict | None, runs: int, warmup: int, load: tuple[
 
 def quiet_rounds(rows: dict) -> list[int]:
     """The rounds (indexes) in which the hypervisor took at most QUIET_STEAL_PCT % of the host's CPU
-    time in every condition's run (a round without that figure is not one)."""
+    time in every condition's run: over its cycle where the run measured that ("cycle_steal_pct"),
+    else over the whole run with its console's start ("host_steal_pct"; rounds saved before the
+    cycle's own was measured). A round without either figure is not one."""
     figures = [rows[c]["figures"] for c in rows]
-    return [i for i in range(len(figures[0]))
-            if all(f[i].get("host_steal_pct", np.inf) <= QUIET_STEAL_PCT for f in figures)]
+    return [i for i in range(len(figures[0])) if all(run_steal_pct(f[i]) <= QUIET_STEAL_PCT for f in figures)]
+
+
+def run_steal_pct(figures: dict) -> float:
+    """The share of the host's CPU time the hypervisor stole in a run (%; `quiet_rounds`), inf unknown."""
+    return figures.get("cycle_steal_pct", figures.get("host_steal_pct", np.inf))
+
+
+def _motion_rows(rows: dict) -> list[str]:
+    """The p99 and std against no console per motion the cycle streams (`plan_motions`), over all
+    rounds, where every run recorded its plans (rounds saved before that: no rows)."""
+    conditions = tuple(rows)
+    if not all("motions" in f for c in conditions for f in rows[c]["figures"]):
+        return []
+    split = {c: [errors_by_motion(np.asarray(e), f["motions"]) for e, f in zip(rows[c]["errors"], rows[c]["figures"])]
+             for c in conditions}
+    names = [n for n, _ in rows["no console"]["figures"][0]["motions"]]
+    lines = []
+    for name in dict.fromkeys(names):
+        if not all(name in run for c in conditions for run in split[c]):
+            continue
+        for metric in ("p99", "std"):
+            ci = paired_bootstrap({c: [run[name] for run in split[c]] for c in conditions}, metric)
+            lines.append(f"| {metric} vs no console, {name} only (95 % interval) | " + " | ".join(
+                f"{100 * (r - 1):+.1f} % ({100 * (lo - 1):+.1f} .. {100 * (hi - 1):+.1f} %)"
+                for r, lo, hi in (ci[c] for c in conditions)) + " |")
+    return lines
 
 
 def _interval_rows(rows: dict, which: str) -> list[str]:

@@ -83,6 +83,45 @@ def test_a_quiet_round_is_one_whose_every_run_had_little_stolen_time():
     assert bench_console.quiet_rounds(rows) == [0, 3]
 
 
+def test_a_quiet_round_is_judged_by_the_cycle_s_own_steal_where_the_run_measured_it():
+    figures = [({"host_steal_pct": 30.0, "cycle_steal_pct": 2.0}, {"host_steal_pct": 1.0}),      # setup stolen only
+               ({"host_steal_pct": 1.0, "cycle_steal_pct": 12.0}, {"host_steal_pct": 1.0})]     # the cycle stolen
+    rows = {c: {"errors": [np.zeros(3)] * 2, "figures": [f[j] for f in figures]}
+            for j, c in enumerate(("no console", "console + browser"))}
+    assert bench_console.quiet_rounds(rows) == [0]
+
+
+def test_each_plan_s_periods_are_named_after_the_state_it_began_in():
+    hover, drop = threading.Thread(), threading.Thread()
+    states = [("HOME", 0.0), ("HOVER", 1.0), ("DROP", 2.0), ("RETURN_HOME", 3.0)]
+    starts = [1.01, 1.02, 1.03, 2.01, 2.02]
+    calls, threads = [(t, t) for t in starts], [hover, hover, hover, drop, drop]
+    motions = bench_console.plan_motions(calls, threads, states)
+    assert motions == [["HOVER", 2], ["DROP", 1]]
+    err = bench_console._period_errors_ms(calls, threads, DT)
+    split = bench_console.errors_by_motion(err, motions)
+    np.testing.assert_allclose(split["HOVER"], err[:2])
+    np.testing.assert_allclose(split["DROP"], err[2:])
+    with pytest.raises(ValueError, match="3 period errors for plans of 4 periods"):
+        bench_console.errors_by_motion(err, motions + [["RETURN_HOME", 1]])
+
+
+def test_the_report_splits_the_jitter_by_motion_only_where_every_run_recorded_its_plans():
+    rng = np.random.default_rng(3)
+    def run(scale):
+        return {"errors": [np.concatenate([rng.random(40), scale * rng.random(40)]) for _ in range(4)],
+                "figures": [{"motions": [["HOVER", 40], ["DROP", 40]]}] * 4}
+    rows = {"no console": run(1.0), "console + browser": run(3.0)}
+    lines = bench_console._motion_rows(rows)
+    assert [line.split(" (95")[0] for line in lines] == [
+        "| p99 vs no console, HOVER only", "| std vs no console, HOVER only",
+        "| p99 vs no console, DROP only", "| std vs no console, DROP only"]
+    drop_p99 = float(lines[2].split("|")[3].split("%")[0])
+    assert drop_p99 > 100.0                          # three times the errors in DROP: about +200 %
+    rows["no console"]["figures"] = [{}] * 4         # rounds saved before the plans were recorded
+    assert bench_console._motion_rows(rows) == []
+
+
 def test_the_console_benches_refuse_to_start_without_their_dev_tools_and_say_how_to_get_them(monkeypatch):
     import importlib.util
 
