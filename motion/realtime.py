@@ -18,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import re
 import sys
 import threading
 from collections.abc import Callable, Iterator
@@ -36,7 +37,44 @@ could wait up to the switch interval. Measured once each way (bench/reports/thro
 RECEIVE_ABOVE_STREAM = 10   # ... the receive interface's thread 90
 CONTROL_ABOVE_STREAM = 5    # ... and the control interface's (its own receive thread) 85
 
+REALTIME_FLAG = "/sys/kernel/realtime"              # "1" on a PREEMPT_RT kernel (ur-rtde reads it too)
+PREEMPT_MODE = "/sys/kernel/debug/sched/preempt"    # a PREEMPT_DYNAMIC kernel's modes, the one in force in
+                                                    # parentheses ("none voluntary (full)"); root and debugfs only
+
 _warned = threading.Event()
+_kernel_warned = threading.Event()
+
+
+def kernel_preemption(realtime_flag: str = REALTIME_FLAG, preempt_mode: str = PREEMPT_MODE) -> str:
+    """How far this kernel interrupts itself for a waking real-time thread: "rt" (PREEMPT_RT),
+    else the PREEMPT_DYNAMIC mode where it can be read ("full", "lazy", "voluntary", "none"),
+    else "unknown" (most kernels, to a user without debugfs)."""
+    try:
+        if open(realtime_flag).read().strip() == "1":
+            return "rt"
+    except OSError:
+        pass
+    try:
+        found = re.search(r"\((\w+)\)", open(preempt_mode).read())
+    except OSError:
+        found = None
+    return found.group(1) if found else "unknown"
+
+
+def warn_unless_realtime_kernel(what: str = "the servoJ streaming thread") -> None:
+    """Log once per process, for a SCHED_FIFO `what`, when the kernel is not known to preempt
+    itself fully: a lower-priority process inside a system call or a page fault then keeps its
+    core until it leaves the kernel, however urgent the thread that wakes. (On the development VM,
+    preemption "none", the stream's jitter in one motion rose with a browser on the same cores:
+    bench/reports/console.md; that this is the cause there is not shown.)"""
+    mode = kernel_preemption()
+    if mode in ("rt", "full") or _kernel_warned.is_set():
+        return
+    _kernel_warned.set()
+    log.warning("%s runs SCHED_FIFO on a kernel that is not real-time (%s is not 1; preemption %s): other work on "
+                "this PC (a browser showing the console, a build) can delay its setpoints by milliseconds; boot a "
+                "PREEMPT_RT kernel (as UR's ROS driver and ur-rtde's real-time setup guides do) for a real arm",
+                what, REALTIME_FLAG, mode if mode != "unknown" else f"unknown: {PREEMPT_MODE} unreadable")
 
 
 def interface_priorities(stream_priority: int) -> tuple[int, int]:

@@ -58,7 +58,7 @@ from motion.errors import PlanRejected
 from motion.executed import MeasuredMotion
 from motion.kinematics import ArmModel
 from motion.realtime import (STREAM_GIL_SWITCH_S, STREAM_PRIORITY, gil_switch_interval, interface_priorities,
-                             make_current_thread_realtime, realtime_call)
+                             make_current_thread_realtime, realtime_call, warn_unless_realtime_kernel)
 from motion.trajectory import CONTROL_PERIOD_S, JointLimits, Plan, validate_speed_fraction
 from motion.transforms import T_from_pose_vector, inv_T, pose_vector_from_T
 
@@ -1069,7 +1069,8 @@ class _Stream:
         self.measured_q: list[np.ndarray] = []
 
     def run(self) -> None:
-        make_current_thread_realtime(self.arm.realtime_priority)
+        if make_current_thread_realtime(self.arm.realtime_priority):
+            warn_unless_realtime_kernel()
         try:
             self.report = self._stream()
         except ArmError as err:                      # ours, already typed (ArmError is a RuntimeError)

@@ -3,6 +3,7 @@ stream logic against a recording stand-in of ur-rtde. The speed slider, refused 
 emergency stop and the stop deceleration run through the loopback controller and the real client
 (tests/test_ur_controller_driver.py); the stand-in stays for what that controller cannot do (a hung
 call, a stalled arm)."""
+import logging
 import os
 import resource
 import socket
@@ -332,6 +333,22 @@ def test_the_streaming_thread_asks_for_realtime_priority(fake):
     arm.realtime_priority = 0                   # the thread keeps the policy of the one that started it
     arm.execute(plan_to([0.4, 0.1, 0.4], q0=arm.q()))
     assert ur.policies == {os.sched_getscheduler(0)}
+
+
+def test_a_real_time_stream_on_a_kernel_that_is_not_says_so_once(fake, monkeypatch, caplog):
+    """SCHED_FIFO does not make the kernel preempt itself: on a kernel with preemption "none" the
+    driver says what that costs, once per process, where the stream did get FIFO."""
+    import motion.realtime as realtime
+
+    arm, ur = fake
+    monkeypatch.setattr(realtime, "kernel_preemption", lambda: "none")
+    monkeypatch.setattr(realtime, "_kernel_warned", threading.Event())
+    arm.realtime_priority = STREAM_PRIORITY
+    with caplog.at_level(logging.WARNING, logger="motion.realtime"):
+        arm.execute(plan_to([0.4, 0.1, 0.3]))
+        arm.execute(plan_to([0.4, 0.1, 0.4], q0=arm.q()))
+    said = [r for r in caplog.records if "not real-time" in r.getMessage()]
+    assert len(said) == (1 if ur.policies == {os.SCHED_FIFO} else 0)
 
 
 def test_a_stream_runs_with_a_short_gil_switch_interval_and_restores_it(fake):
