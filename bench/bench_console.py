@@ -73,13 +73,14 @@ upper end is at most +10 %, missed where its lower end is above +10 %, and not d
 interval spans +10 %: then only more rounds narrow it (its width shrinks about as one over the
 square root of the rounds; `--rounds FILE` keeps them, so later runs add to them). The same rows
 over the quiet rounds only (every run of the round with the hypervisor taking at most 10 % of the
-host's CPU time during its cycle; over the whole run, the console's start included, in rounds saved
-before the cycle's own share was measured) say what the console does on a host that keeps its CPUs, as a cell's own PC
-without a hypervisor does: on this VM the stolen share swings from 0 to 50 % within minutes, in
-the runs without a console as much as in those with one, and it stalls the stream for tens of
-ms. The rows per motion (the plans streamed in HOVER, DROP, RETURN_HOME) split each run's periods by
-the state the runner was in when the plan began, where every run recorded it. Rounds run the conditions in an order rotated by one each round (the first 48 rounds of
-bench/reports/console_rounds.json, saved before, in the order listed). Live images and
+host's CPU time during its cycle; over the whole run, the console's start included, in rounds
+saved before the cycle's own share was measured) say what the console does on a host that keeps
+its CPUs, as a cell's own PC without a hypervisor does: on this VM the stolen share swings from 0
+to 50 % within minutes, in the runs without a console as much as in those with one, and it stalls
+the stream for tens of ms. The rows per motion (the plans streamed in HOVER, DROP, RETURN_HOME)
+split each run's periods by the state the runner was in when the plan began, where every run
+recorded it. Rounds run the conditions in an order rotated by one each round (the first 48 rounds
+of bench/reports/console_rounds.json, saved before, in the order listed). Live images and
 transition delays: the target is >= 2 images/s at the page (1280 x 720) and a transition on the
 page within 200 ms."""
 

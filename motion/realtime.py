@@ -22,6 +22,7 @@ import re
 import sys
 import threading
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any, TypeVar
 
 log = logging.getLogger(__name__)
@@ -50,12 +51,12 @@ def kernel_preemption(realtime_flag: str = REALTIME_FLAG, preempt_mode: str = PR
     else the PREEMPT_DYNAMIC mode where it can be read ("full", "lazy", "voluntary", "none"),
     else "unknown" (most kernels, to a user without debugfs)."""
     try:
-        if open(realtime_flag).read().strip() == "1":
+        if Path(realtime_flag).read_text().strip() == "1":
             return "rt"
     except OSError:
         pass
     try:
-        found = re.search(r"\((\w+)\)", open(preempt_mode).read())
+        found = re.search(r"\((\w+)\)", Path(preempt_mode).read_text())
     except OSError:
         found = None
     return found.group(1) if found else "unknown"
@@ -68,7 +69,7 @@ def warn_unless_realtime_kernel(what: str = "the servoJ streaming thread") -> No
     preemption "none", the stream's jitter in one motion rose with a browser on the same cores:
     bench/reports/console.md; that this is the cause there is not shown.)"""
     mode = kernel_preemption()
-    if mode in ("rt", "full") or _kernel_warned.is_set():
+    if mode in ("rt", "full", "lazy") or _kernel_warned.is_set():     # lazy: a woken FIFO thread preempts at once
         return
     _kernel_warned.set()
     log.warning("%s runs SCHED_FIFO on a kernel that is not real-time (%s is not 1; preemption %s): other work on "

@@ -21,7 +21,7 @@ def test_the_rt_flag_wins_then_the_dynamic_mode_in_force_then_unknown(tmp_path):
 
 
 @pytest.mark.parametrize("mode, warned", [("none", True), ("voluntary", True), ("unknown", True),
-                                          ("full", False), ("rt", False)])
+                                          ("full", False), ("lazy", False), ("rt", False)])
 def test_a_fifo_thread_is_warned_once_unless_the_kernel_preempts_fully(monkeypatch, caplog, mode, warned):
     monkeypatch.setattr(realtime, "kernel_preemption", lambda: mode)
     monkeypatch.setattr(realtime, "_kernel_warned", realtime.threading.Event())
