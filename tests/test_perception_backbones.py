@@ -63,7 +63,9 @@ def test_offline_backbones_contract(name):
     crops = make_crops(rgb, [mask, mask], cfg.input_size, cfg.fill)
     f = bb.embed(crops)
     assert f.shape == (2, cfg.dim) and f.dtype == np.float32 and np.isfinite(f).all()
-    np.testing.assert_array_equal(f[0], f[1])  # deterministic
+    # the same crop at another place in the batch: equal to float32 rounding (BLAS picks its kernels
+    # by tile, and on an AVX-512 host the two rows came out 1 ulp apart), bitwise equal across calls
+    np.testing.assert_allclose(f[0], f[1], rtol=1e-5, atol=1e-6)
     np.testing.assert_array_equal(make_backbone(name).embed(crops), f)  # frozen across instances
     assert bb.identity == make_backbone(name).identity and len(bb.identity["sha256"]) == 64
     # in-plane rotation by 90 degrees barely changes the feature (parts lie in any orientation)
