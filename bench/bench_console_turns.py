@@ -18,7 +18,9 @@ console's pipe still takes the link's events.
 
 Fixed before the first run: std and p99 of the pooled period errors, running over frozen, with a
 95 % interval from resampling whole runs (bench_console.paired_bootstrap), against the 10 % target
-(bench_console.verdict); TURN_S 0.5 s; the first turn drawn per run from --seed.
+(bench_console.verdict); TURN_S 0.5 s; the first turn drawn per run from --seed. Added later
+(bench_console's batch 10 put the whole-run excess in the DROP motion): the same ratio per motion
+(HOVER, DROP, RETURN_HOME), where every run recorded its halves' motions.
 
     python bench/bench_console_turns.py [--runs 24] [--warmup 1] [--out bench/reports/console_turns.md]
 """
@@ -36,9 +38,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_console import (RunProbe, _period_errors_ms, _setpoint_period_s, _stats, load_saved_rounds,  # noqa: E402
-                           merge_saved_rounds, one_run, paired_bootstrap, period_spans, require_bench_tools,
-                           verdict)
+from bench_console import (RunProbe, _period_errors_ms, _setpoint_period_s, _stats, errors_by_motion,  # noqa: E402
+                           load_saved_rounds, merge_saved_rounds, one_run, paired_bootstrap, period_spans,
+                           require_bench_tools, verdict)
 from host_cpu import CpuTimes, cpu_shares, process_stat  # noqa: E402
 
 TURN_S = 0.5
@@ -115,6 +117,20 @@ def split_by_turns(begin: np.ndarray, end: np.ndarray, turns: list[tuple[float, 
             "running": np.flatnonzero(inside & ~state[np.clip(i, 0, None)])}
 
 
+def half_motions(idx: np.ndarray, motions: list[list]) -> list[list]:
+    """The motions of one half's periods (`idx`: ascending indexes into the run's periods, as
+    `split_by_turns` gives them), as [name, periods] runs in order (bench_console.plan_motions's
+    form, so bench_console.errors_by_motion splits the half's errors)."""
+    names = np.repeat([n for n, _ in motions], [c for _, c in motions])
+    out: list[list] = []
+    for name in names[idx]:
+        if out and out[-1][0] == name:
+            out[-1][1] += 1
+        else:
+            out.append([str(name), 1])
+    return out
+
+
 def periods_overlapping(begin: np.ndarray, end: np.ndarray, calls: list[tuple[float, float]]) -> int:
     """How many periods (begin, end: s) overlap at least one of `calls` ((start, end) s)."""
     hit = np.zeros(begin.size, dtype=bool)
@@ -140,8 +156,10 @@ def one_turned_run(tmp: Path, turn_s: float, frozen_first: bool) -> tuple[dict[s
     timer = probe.timers[0]
     begin, end = period_spans(timer.calls, timer.threads)
     err = _period_errors_ms(timer.calls, timer.threads, _setpoint_period_s(probe.arm))
-    halves = {h: err[idx] for h, idx in split_by_turns(begin, end, turns).items()}
+    split = split_by_turns(begin, end, turns)
+    halves = {h: err[idx] for h, idx in split.items()}
     figures = dict(figures, turns=len(turns) - 1, periods=int(err.size),
+                   half_motions={h: half_motions(idx, figures["motions"]) for h, idx in split.items()},
                    left_out=int(err.size - sum(v.size for v in halves.values())),
                    periods_with_observer=periods_overlapping(begin, end, [(t, t + w) for w, _, t in probe.hooks]))
     if shares is not None:
@@ -195,6 +213,7 @@ def report(rows: dict, warmup: int, turn_s: float, seed: int, saved: int = 0) ->
         lines.append(f"| {metric}, running vs frozen (95 % interval over runs) | - | "
                      f"{100 * (ratio - 1):+.1f} % ({100 * (lo - 1):+.1f} .. {100 * (hi - 1):+.1f} %) |")
         lines.append(f"| {metric}: the 10 % target | - | {verdict(lo, hi)} |")
+    lines += _motion_rows(rows)
     for key, label in (("periods", "periods"), ("left_out", "periods across a change of turn, left out"),
                        ("turns", "turns"),
                        ("periods_with_observer", "periods (of all) during which a console observer ran on the "
@@ -206,6 +225,26 @@ def report(rows: dict, warmup: int, turn_s: float, seed: int, saved: int = 0) ->
             lines.append(f"| {label}, median over runs (range) | {np.median(values):.1f} "
                          f"({min(values):.1f} .. {max(values):.1f}) | |")
     return "\n".join(lines)
+
+
+def _motion_rows(rows: dict) -> list[str]:
+    """p99 and std, running vs frozen, per motion the cycle streams, where every run recorded its
+    halves' motions (runs saved before that: no rows)."""
+    figures = rows["running"]["figures"]
+    if not all("half_motions" in f for f in figures):
+        return []
+    split = {h: [errors_by_motion(np.asarray(e), f["half_motions"][h]) for e, f in zip(rows[h]["errors"], figures)]
+             for h in HALVES}
+    lines = []
+    for name in dict.fromkeys(n for n, _ in figures[0]["motions"]):
+        if not all(name in run for h in HALVES for run in split[h]):
+            continue
+        for metric in ("p99", "std"):
+            ratio, lo, hi = paired_bootstrap({h: [run[name] for run in split[h]] for h in HALVES}, metric,
+                                             base="frozen")["running"]
+            lines.append(f"| {metric}, running vs frozen, {name} only (95 % interval over runs) | - | "
+                         f"{100 * (ratio - 1):+.1f} % ({100 * (lo - 1):+.1f} .. {100 * (hi - 1):+.1f} %) |")
+    return lines
 
 
 def main() -> None:

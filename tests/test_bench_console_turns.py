@@ -26,6 +26,31 @@ def test_a_period_counts_for_its_turn_and_one_across_a_change_or_outside_the_tur
     assert halves["running"].tolist() == [3]
 
 
+def test_each_half_s_periods_keep_the_motion_they_were_streamed_in():
+    motions = [["HOVER", 3], ["DROP", 4]]                       # periods 0-2 HOVER, 3-6 DROP
+    assert turns.half_motions(np.array([0, 2, 3, 6]), motions) == [["HOVER", 2], ["DROP", 2]]
+    assert turns.half_motions(np.array([4, 5]), motions) == [["DROP", 2]]
+    assert turns.half_motions(np.array([], dtype=int), motions) == []
+
+
+def test_the_report_splits_running_against_frozen_by_motion_where_the_runs_recorded_it():
+    rng = np.random.default_rng(5)
+    motions = [["HOVER", 40], ["DROP", 40]]
+    figures = [{"motions": motions, "half_motions": {"frozen": [["HOVER", 20], ["DROP", 20]],
+                                                     "running": [["HOVER", 20], ["DROP", 20]]}}] * 4
+    rows = {"frozen": {"errors": [rng.random(40) for _ in range(4)], "figures": figures},
+            "running": {"errors": [np.concatenate([rng.random(20), 3 * rng.random(20)]) for _ in range(4)],
+                        "figures": figures}}
+    lines = turns._motion_rows(rows)
+    assert [line.split(" (95")[0] for line in lines] == [
+        "| p99, running vs frozen, HOVER only", "| std, running vs frozen, HOVER only",
+        "| p99, running vs frozen, DROP only", "| std, running vs frozen, DROP only"]
+    assert float(lines[3].split("|")[3].split("%")[0]) > 100.0      # DROP's running errors three times larger
+    assert abs(float(lines[1].split("|")[3].split("%")[0])) < 50.0
+    rows["running"]["figures"] = rows["frozen"]["figures"] = [{"motions": motions}] * 4   # saved before
+    assert turns._motion_rows(rows) == []
+
+
 def _state(pid: int) -> str:
     return process_stat(pid)[0]
 
