@@ -568,7 +568,10 @@ class UrRtdeArm:
             runtime = int(r.getRuntimeState())
             if int(r.getRobotMode()) == ROBOT_MODE_RUNNING and runtime in (RUNTIME_STOPPING, RUNTIME_STOPPED):
                 raise ProgramStopped(f"{st.fault} {where}; recover() re-uploads it")
-            if paused_ok and int(r.getRobotMode()) == ROBOT_MODE_RUNNING and runtime != RUNTIME_PLAYING:
+            # pausing / paused / resuming, or playing again since status() read it (a resume between
+            # the two reads: each getter reads the newest package)
+            if paused_ok and int(r.getRobotMode()) == ROBOT_MODE_RUNNING and (
+                    runtime != RUNTIME_PLAYING or self.status().state is not ArmState.FAULT):
                 return
             raise ArmFault(f"controller fault ({st.fault}) {where}")
 

@@ -351,6 +351,22 @@ def test_a_real_time_stream_on_a_kernel_that_is_not_says_so_once(fake, monkeypat
     assert len(said) == (1 if ur.policies == {os.SCHED_FIFO} else 0)
 
 
+def test_a_resume_between_the_status_read_and_the_pause_check_is_not_a_fault(fake):
+    """status() reads the runtime state, then the pause check reads it again: a program resumed
+    between the two (pendant play, seen in CI as a fault 'control program paused' at the resume)
+    is playing, not faulted."""
+    arm, ur = fake
+    ur.program, ur.pause_visible_at = 4, 0
+    reads = iter([4])                               # status() sees paused, every later read playing
+    arm._receive.getRuntimeState = lambda: next(reads, 2)
+    arm._raise_if_unsafe("at the resume", paused_ok=True)
+    ur.program = 4
+    arm._receive.getRuntimeState = lambda: 4        # still paused: the stream waits, no fault
+    arm._raise_if_unsafe("while paused", paused_ok=True)
+    with pytest.raises(ArmFault, match="control program paused"):
+        arm._raise_if_unsafe("outside a stream")
+
+
 def test_a_stream_runs_with_a_short_gil_switch_interval_and_restores_it(fake):
     """Each ur-rtde call releases the GIL; behind a thread busy in Python the loop waited up to
     the default 5 ms switch interval to take it back, after each of its calls."""
