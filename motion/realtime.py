@@ -43,7 +43,7 @@ PREEMPT_MODE = "/sys/kernel/debug/sched/preempt"    # a PREEMPT_DYNAMIC kernel's
                                                     # parentheses ("none voluntary (full)"); root and debugfs only
 
 _warned = threading.Event()
-_kernel_warned = threading.Event()
+_kernel_checked = threading.Event()
 
 
 def kernel_preemption(realtime_flag: str = REALTIME_FLAG, preempt_mode: str = PREEMPT_MODE) -> str:
@@ -68,10 +68,12 @@ def warn_unless_realtime_kernel(what: str = "the servoJ streaming thread") -> No
     core until it leaves the kernel, however urgent the thread that wakes. (On the development VM,
     preemption "none", the stream's jitter in one motion rose with a browser on the same cores:
     bench/reports/console.md; that this is the cause there is not shown.)"""
-    mode = kernel_preemption()
-    if mode in ("rt", "full", "lazy") or _kernel_warned.is_set():     # lazy: a woken FIFO thread preempts at once
+    if _kernel_checked.is_set():                  # the kernel does not change: read it once per process
         return
-    _kernel_warned.set()
+    _kernel_checked.set()
+    mode = kernel_preemption()
+    if mode in ("rt", "full", "lazy"):            # lazy: a woken FIFO thread preempts at once
+        return
     log.warning("%s runs SCHED_FIFO on a kernel that is not real-time (%s is not 1; preemption %s): other work on "
                 "this PC (a browser showing the console, a build) can delay its setpoints by milliseconds; boot a "
                 "PREEMPT_RT kernel (as UR's ROS driver and ur-rtde's real-time setup guides do) for a real arm",

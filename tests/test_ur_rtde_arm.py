@@ -342,7 +342,7 @@ def test_a_real_time_stream_on_a_kernel_that_is_not_says_so_once(fake, monkeypat
 
     arm, ur = fake
     monkeypatch.setattr(realtime, "kernel_preemption", lambda: "none")
-    monkeypatch.setattr(realtime, "_kernel_warned", threading.Event())
+    monkeypatch.setattr(realtime, "_kernel_checked", threading.Event())
     arm.realtime_priority = STREAM_PRIORITY
     with caplog.at_level(logging.WARNING, logger="motion.realtime"):
         arm.execute(plan_to([0.4, 0.1, 0.3]))
