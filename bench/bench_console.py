@@ -491,6 +491,24 @@ def run_steal_pct(figures: dict) -> float:
     return figures.get("cycle_steal_pct", figures.get("host_steal_pct", np.inf))
 
 
+def motion_intervals(split: dict[str, list[dict[str, np.ndarray]]], names: list[str],
+                     base: str) -> dict[str, dict[str, dict[str, tuple[float, float, float]]]]:
+    """Per motion of `names` (in order) that every run of every condition in `split` (condition ->
+    per run: motion -> period errors, `errors_by_motion`) has: per metric ("p99", "std") the
+    `paired_bootstrap` ratios against `base`."""
+    out: dict = {}
+    for name in dict.fromkeys(names):
+        if all(name in run for runs in split.values() for run in runs):
+            out[name] = {metric: paired_bootstrap({c: [run[name] for run in runs] for c, runs in split.items()},
+                                                  metric, base=base) for metric in ("p99", "std")}
+    return out
+
+
+def ratio_text(ratio: float, lo: float, hi: float) -> str:
+    """A ratio and its 95 % interval as percentages: '+5.2 % (-15.2 .. +27.4 %)'."""
+    return f"{100 * (ratio - 1):+.1f} % ({100 * (lo - 1):+.1f} .. {100 * (hi - 1):+.1f} %)"
+
+
 def _motion_rows(rows: dict) -> list[str]:
     """The p99 and std against no console per motion the cycle streams (`plan_motions`), over all
     rounds, where every run recorded its plans (rounds saved before that: no rows)."""
@@ -500,16 +518,9 @@ def _motion_rows(rows: dict) -> list[str]:
     split = {c: [errors_by_motion(np.asarray(e), f["motions"]) for e, f in zip(rows[c]["errors"], rows[c]["figures"])]
              for c in conditions}
     names = [n for n, _ in rows["no console"]["figures"][0]["motions"]]
-    lines = []
-    for name in dict.fromkeys(names):
-        if not all(name in run for c in conditions for run in split[c]):
-            continue
-        for metric in ("p99", "std"):
-            ci = paired_bootstrap({c: [run[name] for run in split[c]] for c in conditions}, metric)
-            lines.append(f"| {metric} vs no console, {name} only (95 % interval) | " + " | ".join(
-                f"{100 * (r - 1):+.1f} % ({100 * (lo - 1):+.1f} .. {100 * (hi - 1):+.1f} %)"
-                for r, lo, hi in (ci[c] for c in conditions)) + " |")
-    return lines
+    return [f"| {metric} vs no console, {name} only (95 % interval) | "
+            + " | ".join(ratio_text(*ci[c]) for c in conditions) + " |"
+            for name, metrics in motion_intervals(split, names, "no console").items() for metric, ci in metrics.items()]
 
 
 def _interval_rows(rows: dict, which: str) -> list[str]:
@@ -518,9 +529,8 @@ def _interval_rows(rows: dict, which: str) -> list[str]:
     conditions, runs, lines = tuple(rows), len(rows["no console"]["errors"]), []
     for metric in ("p99", "std"):
         ci = paired_bootstrap({c: rows[c]["errors"] for c in conditions}, metric)
-        lines.append(f"| {metric} vs no console (95 % interval){which} | " + " | ".join(
-            f"{100 * (r - 1):+.1f} % ({100 * (lo - 1):+.1f} .. {100 * (hi - 1):+.1f} %)" for r, lo, hi in
-            (ci[c] for c in conditions)) + " |")
+        lines.append(f"| {metric} vs no console (95 % interval){which} | "
+                     + " | ".join(ratio_text(*ci[c]) for c in conditions) + " |")
         lines.append(f"| {metric}: the 10 % target{which} | - | "
                      + " | ".join(verdict(*ci[c][1:]) for c in conditions[1:]) + " |")
         lines.append(f"| {metric}: rounds for a +/-10 % interval (estimate){which} | - | " + " | ".join(

@@ -39,8 +39,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_console import (RunProbe, _period_errors_ms, _setpoint_period_s, _stats, errors_by_motion,  # noqa: E402
-                           load_saved_rounds, merge_saved_rounds, one_run, paired_bootstrap, period_spans,
-                           require_bench_tools, verdict)
+                           load_saved_rounds, merge_saved_rounds, motion_intervals, one_run, paired_bootstrap,
+                           period_spans, ratio_text, require_bench_tools, verdict)
 from host_cpu import CpuTimes, cpu_shares, process_stat  # noqa: E402
 
 TURN_S = 0.5
@@ -210,8 +210,7 @@ def report(rows: dict, warmup: int, turn_s: float, seed: int, saved: int = 0) ->
                                                     for h in HALVES) + " |")
     for metric in ("p99", "std"):
         ratio, lo, hi = paired_bootstrap(errors, metric, base="frozen")["running"]
-        lines.append(f"| {metric}, running vs frozen (95 % interval over runs) | - | "
-                     f"{100 * (ratio - 1):+.1f} % ({100 * (lo - 1):+.1f} .. {100 * (hi - 1):+.1f} %) |")
+        lines.append(f"| {metric}, running vs frozen (95 % interval over runs) | - | {ratio_text(ratio, lo, hi)} |")
         lines.append(f"| {metric}: the 10 % target | - | {verdict(lo, hi)} |")
     lines += _motion_rows(rows)
     for key, label in (("periods", "periods"), ("left_out", "periods across a change of turn, left out"),
@@ -235,16 +234,9 @@ def _motion_rows(rows: dict) -> list[str]:
         return []
     split = {h: [errors_by_motion(np.asarray(e), f["half_motions"][h]) for e, f in zip(rows[h]["errors"], figures)]
              for h in HALVES}
-    lines = []
-    for name in dict.fromkeys(n for n, _ in figures[0]["motions"]):
-        if not all(name in run for h in HALVES for run in split[h]):
-            continue
-        for metric in ("p99", "std"):
-            ratio, lo, hi = paired_bootstrap({h: [run[name] for run in split[h]] for h in HALVES}, metric,
-                                             base="frozen")["running"]
-            lines.append(f"| {metric}, running vs frozen, {name} only (95 % interval over runs) | - | "
-                         f"{100 * (ratio - 1):+.1f} % ({100 * (lo - 1):+.1f} .. {100 * (hi - 1):+.1f} %) |")
-    return lines
+    return [f"| {metric}, running vs frozen, {name} only (95 % interval over runs) | - | {ratio_text(*ci['running'])} |"
+            for name, metrics in motion_intervals(split, [n for n, _ in figures[0]["motions"]], "frozen").items()
+            for metric, ci in metrics.items()]
 
 
 def main() -> None:
