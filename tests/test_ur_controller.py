@@ -187,8 +187,9 @@ def test_receive_reports_the_simulated_arm(controller):
 def test_control_uploads_script_and_plays(controller):
     with connected(controller) as (r, c):
         assert c.isConnected() and c.isProgramRunning()
-        assert r.getRuntimeState() == 2
-        assert r.getRobotStatus() & 0b11 == 0b11       # power on + program running
+        # the receive interface's own RTDE stream can be a package behind the control interface's
+        assert wait_for(lambda: r.getRuntimeState() == 2, 0.5), r.getRuntimeState()
+        assert wait_for(lambda: r.getRobotStatus() & 0b11 == 0b11, 0.5)   # power on + program running
         assert "PLAYING" in dashboard("programState")[1]
         q = np.array(r.getActualQ())
         # IK round trip through the controller (commands 30 and 46)
