@@ -16,6 +16,7 @@ priority and the driver says so once, with that fix.
 from __future__ import annotations
 
 import contextlib
+import gc
 import logging
 import os
 import re
@@ -108,6 +109,36 @@ def gil_switch_interval(seconds: float) -> Iterator[None]:
         yield
     finally:
         sys.setswitchinterval(before)
+
+
+_collector_lock = threading.Lock()
+_collector_holders = 0             # blocks inside no_garbage_collection now, over all threads
+_collector_was_enabled = False     # the collector's state when the first of them began
+
+
+@contextlib.contextmanager
+def no_garbage_collection() -> Iterator[None]:
+    """Run the block with Python's cyclic garbage collector off, process-wide; then put it back
+    as it was before the first of the blocks open at once (any thread's) began. Reference
+    counting still frees everything that is not part of a cycle; the cycles made meanwhile wait
+    for the next collection after the block. A collection runs on whichever thread's allocation
+    crosses the threshold and holds the GIL until it ends, so during a stream it stopped the
+    streaming thread for its whole length: once a cycle through the loopback controller on this
+    2-core VM (on the stream's own thread, or the console's link), 3.1-5.9 ms without the console
+    and 5.4-18.2 ms with it and a browser (bench/reports/console.md)."""
+    global _collector_holders, _collector_was_enabled
+    with _collector_lock:
+        if _collector_holders == 0:
+            _collector_was_enabled = gc.isenabled()
+            gc.disable()
+        _collector_holders += 1
+    try:
+        yield
+    finally:
+        with _collector_lock:
+            _collector_holders -= 1
+            if _collector_holders == 0 and _collector_was_enabled:
+                gc.enable()
 
 
 @contextlib.contextmanager

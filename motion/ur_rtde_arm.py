@@ -58,7 +58,8 @@ from motion.errors import PlanRejected
 from motion.executed import MeasuredMotion
 from motion.kinematics import ArmModel
 from motion.realtime import (STREAM_GIL_SWITCH_S, STREAM_PRIORITY, gil_switch_interval, interface_priorities,
-                             make_current_thread_realtime, realtime_call, warn_unless_realtime_kernel)
+                             make_current_thread_realtime, no_garbage_collection, realtime_call,
+                             warn_unless_realtime_kernel)
 from motion.trajectory import CONTROL_PERIOD_S, JointLimits, Plan, validate_speed_fraction
 from motion.transforms import T_from_pose_vector, inv_T, pose_vector_from_T
 
@@ -674,7 +675,8 @@ class UrRtdeArm:
         thread = threading.Thread(target=stream.run, name="ur_rtde:stream", daemon=True)
         deadline = time.monotonic() + plan.duration + self.max_pause_s + 5.0
         self._moving = True
-        with gil_switch_interval(STREAM_GIL_SWITCH_S):   # the stream takes the GIL back at once
+        # the stream takes the GIL back at once, and no garbage collection holds it meanwhile
+        with gil_switch_interval(STREAM_GIL_SWITCH_S), no_garbage_collection():
             try:
                 thread.start()
                 while True:

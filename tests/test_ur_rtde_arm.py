@@ -3,6 +3,7 @@ stream logic against a recording stand-in of ur-rtde. The speed slider, refused 
 emergency stop and the stop deceleration run through the loopback controller and the real client
 (tests/test_ur_controller_driver.py); the stand-in stays for what that controller cannot do (a hung
 call, a stalled arm)."""
+import gc
 import logging
 import os
 import resource
@@ -24,7 +25,7 @@ from motion.transforms import make_T, pose_vector_from_T, rot_x
 from motion import ur_rtde_arm
 from motion.ur_rtde_arm import (MAX_SETPOINT_GAP_RAD, SERVO_PERIODS, WATCHDOG_HZ, MotionIncomplete,
                                 ProgramStopped, StreamDiverged, UrRtdeArm, UrRtdeBackend, _Slots, _Worker, probe_rtde)
-from motion.realtime import STREAM_GIL_SWITCH_S, STREAM_PRIORITY
+from motion.realtime import STREAM_GIL_SWITCH_S, STREAM_PRIORITY, no_garbage_collection
 from motion.transforms import T_from_pose_vector
 
 MODEL = ArmModel.from_name("ur5e", T_flange_tcp=make_T(p=[0.0, 0.0, 0.05]))
@@ -66,6 +67,7 @@ class FakeUR:
         self.policies = set()      # their scheduling policies (os.SCHED_*)
         self.built_at = []         # (interface, policy, priority) of the thread that constructed it
         self.switch_intervals = set()   # Python's GIL switch interval (s) at each servoJ
+        self.collector = set()          # whether Python's garbage collector was on, at each servoJ
         self.watchdog = []         # setWatchdog frequencies, in order
         self.kicks = 0
         self.refused = 0
@@ -135,6 +137,7 @@ class FakeControl:
         ur.threads.add(threading.get_ident())
         ur.policies.add(os.sched_getscheduler(0))
         ur.switch_intervals.add(sys.getswitchinterval())
+        ur.collector.add(gc.isenabled())
         ur.servo_times.append(t)
         ur.servo_ticks.append(ur.ticks)
         ur.gaps.append(float(np.abs(np.array(q) - ur.q).max()))
@@ -375,6 +378,40 @@ def test_a_stream_runs_with_a_short_gil_switch_interval_and_restores_it(fake):
     arm.execute(plan_to([0.4, 0.1, 0.3]))
     assert ur.switch_intervals == {min(before, STREAM_GIL_SWITCH_S)}
     assert sys.getswitchinterval() == before
+
+
+def test_no_garbage_collection_runs_during_a_stream_and_the_collector_comes_back(fake):
+    """A collection holds the GIL until it ends, on whichever thread allocated past the threshold:
+    it stopped the stream 3-18 ms once a cycle (bench/reports/console.md). Off while a plan
+    streams, back on after it, after a fault mid-plan too; left off for a user who turned it off."""
+    arm, ur = fake
+    assert gc.isenabled()
+    arm.execute(plan_to([0.4, 0.1, 0.3]))
+    assert ur.collector == {False}
+    assert gc.isenabled()
+    gc.disable()
+    try:
+        arm.execute(PLANNER.joint(ur.q, Q_HOME))
+        assert not gc.isenabled()
+    finally:
+        gc.enable()
+    ur.protective_after = len(ur.servoj) + 20
+    with pytest.raises(ProtectiveStop):
+        arm.execute(plan_to([0.4, 0.1, 0.3]))
+    assert ur.collector == {False}
+    assert gc.isenabled()
+
+
+def test_the_collector_stays_off_until_the_last_of_overlapping_blocks_ends():
+    """Two threads' blocks that overlap without nesting (two arms streaming at once): the first
+    to end must not turn the collector back on under the other."""
+    first, second = no_garbage_collection(), no_garbage_collection()
+    first.__enter__()
+    second.__enter__()
+    first.__exit__(None, None, None)
+    assert not gc.isenabled()
+    second.__exit__(None, None, None)
+    assert gc.isenabled()
 
 
 def test_the_interfaces_receive_threads_are_started_above_the_streaming_loop():
