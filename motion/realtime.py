@@ -66,9 +66,9 @@ def kernel_preemption(realtime_flag: str = REALTIME_FLAG, preempt_mode: str = PR
 def warn_unless_realtime_kernel(what: str = "the servoJ streaming thread") -> None:
     """Log once per process, for a SCHED_FIFO `what`, when the kernel is not known to preempt
     itself fully: a lower-priority process inside a system call or a page fault then keeps its
-    core until it leaves the kernel, however urgent the thread that wakes. (On the development VM,
-    preemption "none", the stream's jitter in one motion rose with a browser on the same cores:
-    bench/reports/console.md; that this is the cause there is not shown.)"""
+    core until it leaves the kernel, however urgent the thread that wakes. (The development VM runs
+    preemption "none"; the rise in one motion's jitter with a browser there, once suspected of this,
+    was a garbage collection: `no_garbage_collection`, bench/reports/console.md.)"""
     if _kernel_checked.is_set():                  # the kernel does not change: read it once per process
         return
     _kernel_checked.set()

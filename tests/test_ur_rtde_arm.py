@@ -408,9 +408,11 @@ def test_the_collector_stays_off_until_the_last_of_overlapping_blocks_ends():
     first, second = no_garbage_collection(), no_garbage_collection()
     first.__enter__()
     second.__enter__()
-    first.__exit__(None, None, None)
-    assert not gc.isenabled()
-    second.__exit__(None, None, None)
+    try:
+        first.__exit__(None, None, None)
+        assert not gc.isenabled()
+    finally:
+        second.__exit__(None, None, None)     # a failure above must not leave later tests without a collector
     assert gc.isenabled()
 
 
